@@ -1,0 +1,52 @@
+"""Actors: deterministic tanh policy (TD3, CTD4, classification) and squashed Gaussian (SAC)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from qbins.nets import mlp
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class DeterministicActor(nn.Module):
+    """a = tanh(MLP(s)), in [-1, 1]^A."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim, hidden)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class SquashedGaussianActor(nn.Module):
+    """SAC actor (Haarnoja et al. 2018, App. C): u ~ N(mu(s), sigma(s)), a = tanh(u).
+
+    log pi(a|s) = log N(u) - sum log(1 - tanh(u)^2), the correction written in the stable form
+    2 (log 2 - u - softplus(-2u)). log sigma is clamped to [-5, 2].
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden):
+        super().__init__()
+        self.trunk = nn.Sequential(mlp(obs_dim, hidden[-1], hidden[:-1]), nn.ReLU())
+        self.mu = nn.Linear(hidden[-1], act_dim)
+        self.log_std = nn.Linear(hidden[-1], act_dim)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """Deterministic action tanh(mu(s))."""
+        return torch.tanh(self.mu(self.trunk(obs)))
+
+    def sample(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Reparameterised sample and its log-probability: (B, A), (B,)."""
+        h = self.trunk(obs)
+        mu = self.mu(h)
+        log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        u = mu + log_std.exp() * torch.randn_like(mu)
+        log_prob = (-0.5 * ((u - mu) / log_std.exp()).square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        return torch.tanh(u), log_prob

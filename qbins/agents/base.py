@@ -1,0 +1,75 @@
+"""What every agent shares: acting, lower-bound targets, optimizers, parameter counts."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from qbins.buffer import Batch
+from qbins.config import Config
+from qbins.nets import count_params
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with the multi-tensor (foreach) implementation."""
+    return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+def lower_bound_tensor(cfg: Config, batch: Batch) -> Tensor | None:
+    """Per-sample lower bound of the TD target (spec "Q-value lower bound")."""
+    if cfg.lower_bound == "none":
+        return None
+    if cfg.lower_bound == "vmin":
+        return torch.full_like(batch.reward, cfg.v_min)
+    return batch.return_to_go  # -inf where the episode did not terminate
+
+
+class Agent(nn.Module):
+    """Base of the two agent families: holds ``actor``, ``critic`` and the config."""
+
+    actor: nn.Module
+    critic: nn.Module
+
+    def __init__(self, cfg: Config, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
+        self.n_updates = 0
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def params_actor(self) -> int:
+        return count_params(self.actor)
+
+    def params_critic(self) -> int:
+        return count_params(self.critic)
+
+    def reset_noise(self) -> None:
+        """Called at the start of every training episode."""
+
+    def explore(self, obs: Tensor) -> Tensor:
+        """Exploration action in [-1, 1]^A for a batch of observations."""
+        raise NotImplementedError
+
+    def update(self, batch: Batch) -> dict[str, Tensor]:
+        """One gradient update; returns detached scalar tensors (no host sync)."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Action in [-1, 1]^A for one observation (or a batch)."""
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        single = x.dim() == 1
+        x = x.reshape(1, -1) if single else x
+        a = self.actor(x) if deterministic else self.explore(x)
+        a = a.cpu().numpy()
+        return a[0] if single else a
+
+    def extra_state(self) -> dict:
+        """Optimizer states etc., saved in checkpoints."""
+        return {"n_updates": self.n_updates}
+
+    def load_extra_state(self, state: dict) -> None:
+        self.n_updates = state.get("n_updates", 0)

@@ -1,0 +1,108 @@
+"""Deterministic-actor agents on one update rule: the classification agent, TD3 and CTD4.
+
+They differ only in the critic component and two numbers (spec ``algorithms.md``):
+
+| agent  | critic                       | policy_delay | target smoothing |
+|--------|------------------------------|--------------|------------------|
+| ce/kl  | categorical, 51 atoms, CE/KL | 1            | none             |
+| td3    | twin scalar, MSE             | 2            | 0.2, clip 0.5    |
+| ctd4   | 3 Gaussian, Kalman fusion    | 2            | 0.2, clip 0.5    |
+
+Update (Kim 2025 Alg. 1; Fujimoto et al. 2018 Alg. 1; Valencia et al. 2024 Alg. 1):
+a' = pi_target(s') (+ clip(N(0, s), -c, c), clipped to [-1, 1]); critic step on its TD target;
+every ``policy_delay`` updates: actor step on -mean Q(s, pi(s)) and Polyak target updates.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import Tensor, nn
+
+from qbins.actors import DeterministicActor
+from qbins.agents.base import Agent, adam, lower_bound_tensor
+from qbins.buffer import Batch
+from qbins.config import Config
+from qbins.functional.polyak import polyak_update
+
+
+def frozen_copy(module: nn.Module) -> nn.Module:
+    target = copy.deepcopy(module)
+    target.requires_grad_(False)
+    return target
+
+
+class DeterministicAgent(Agent):
+    """Deterministic tanh actor + any critic component + Gaussian or OU exploration noise."""
+
+    def __init__(self, cfg: Config, obs_dim: int, act_dim: int, critic: nn.Module):
+        super().__init__(cfg, obs_dim, act_dim)
+        self.actor = DeterministicActor(obs_dim, act_dim, cfg.hidden)
+        self.critic = critic
+        self.actor_target = frozen_copy(self.actor)
+        self.critic_target = frozen_copy(self.critic)
+        self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
+        self.register_buffer("ou_state", torch.zeros(act_dim))
+
+    def reset_noise(self) -> None:
+        self.ou_state.zero_()
+
+    @torch.no_grad()
+    def explore(self, obs: Tensor) -> Tensor:
+        a = self.actor(obs)
+        sigma = self.cfg.exploration_noise
+        if self.cfg.exploration == "ou":  # Ornstein-Uhlenbeck, theta 0.15, dt 1e-2 (as RL Zoo)
+            theta, dt = 0.15, 1e-2
+            self.ou_state += -theta * self.ou_state * dt + sigma * dt**0.5 * torch.randn_like(self.ou_state)
+            noise = self.ou_state
+        else:
+            noise = sigma * torch.randn_like(a)
+        return (a + noise).clamp(-1.0, 1.0)
+
+    def critic_loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        cfg = self.cfg
+        with torch.no_grad():
+            next_act = self.actor_target(batch.next_obs)
+            if cfg.target_noise > 0:
+                noise = (torch.randn_like(next_act) * cfg.target_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+                next_act = (next_act + noise).clamp(-1.0, 1.0)
+            target = self.critic_target.target(
+                batch.next_obs, next_act, batch.reward, batch.terminated, cfg.gamma, lower_bound_tensor(cfg, batch)
+            )
+        return self.critic.loss(batch.obs, batch.act, target)
+
+    def actor_loss(self, obs: Tensor) -> Tensor:
+        """-mean_b Q(s_b, pi(s_b)); the critic's weights are frozen so they get no gradient."""
+        self.critic.requires_grad_(False)
+        try:
+            return -self.critic.q_value(obs, self.actor(obs)).mean()
+        finally:
+            self.critic.requires_grad_(True)
+
+    def update(self, batch: Batch) -> dict[str, Tensor]:
+        self.n_updates += 1
+        loss, metrics = self.critic_loss(batch)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        metrics["critic_loss"] = loss.detach()
+        if self.n_updates % self.cfg.policy_delay == 0:
+            actor_loss = self.actor_loss(batch.obs)
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            polyak_update(self.critic, self.critic_target, self.cfg.tau)
+            polyak_update(self.actor, self.actor_target, self.cfg.tau)
+            metrics["actor_loss"] = actor_loss.detach()
+        return metrics
+
+    def extra_state(self) -> dict:
+        return {**super().extra_state(), "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict()}
+
+    def load_extra_state(self, state: dict) -> None:
+        super().load_extra_state(state)
+        if "actor_opt" in state:
+            self.actor_opt.load_state_dict(state["actor_opt"])
+            self.critic_opt.load_state_dict(state["critic_opt"])

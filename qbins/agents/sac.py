@@ -1,0 +1,92 @@
+"""SAC v2 (Haarnoja et al. 2018b) with automatic entropy temperature, SB3's update order.
+
+alpha step: J(alpha) = -E[log alpha (log pi(a|s) + H_target)], H_target = -|A|;
+critic step: y = r + gamma (1 - d) (min_j Q_target_j(s', a') - alpha log pi(a'|s')), a' ~ pi(s');
+actor step: J(pi) = E[alpha log pi(a|s) - min_j Q_j(s, a)], a ~ pi(s) reparameterised.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from qbins.actors import SquashedGaussianActor
+from qbins.agents.base import Agent, adam, lower_bound_tensor
+from qbins.agents.deterministic import frozen_copy
+from qbins.buffer import Batch
+from qbins.config import Config
+from qbins.functional.polyak import polyak_update
+
+
+class SACAgent(Agent):
+    def __init__(self, cfg: Config, obs_dim: int, act_dim: int, critic: nn.Module):
+        super().__init__(cfg, obs_dim, act_dim)
+        self.actor = SquashedGaussianActor(obs_dim, act_dim, cfg.hidden)
+        self.critic = critic
+        self.critic_target = frozen_copy(critic)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
+        self.target_entropy = -float(act_dim) if cfg.target_entropy is None else cfg.target_entropy
+        self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
+        self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
+
+    @torch.no_grad()
+    def explore(self, obs: Tensor) -> Tensor:
+        return self.actor.sample(obs)[0]
+
+    def alpha_loss(self, log_prob: Tensor) -> Tensor:
+        return -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+
+    def critic_loss(self, batch: Batch, alpha: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        with torch.no_grad():
+            next_act, next_log_prob = self.actor.sample(batch.next_obs)
+            target = self.critic_target.target(
+                batch.next_obs, next_act, batch.reward, batch.terminated, self.cfg.gamma,
+                lower_bound_tensor(self.cfg, batch), next_bonus=-alpha * next_log_prob,
+            )
+        return self.critic.loss(batch.obs, batch.act, target)
+
+    def actor_loss(self, obs: Tensor, act: Tensor, log_prob: Tensor, alpha: Tensor) -> Tensor:
+        """E[alpha log pi - min_j Q_j(s, a)]; the critic's weights are frozen (no gradient)."""
+        self.critic.requires_grad_(False)
+        try:
+            return (alpha * log_prob - self.critic.q_value(obs, act)).mean()
+        finally:
+            self.critic.requires_grad_(True)
+
+    def update(self, batch: Batch) -> dict[str, Tensor]:
+        self.n_updates += 1
+        act, log_prob = self.actor.sample(batch.obs)
+        alpha_loss = self.alpha_loss(log_prob)
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        alpha = self.log_alpha.detach().exp()
+
+        loss, metrics = self.critic_loss(batch, alpha)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+
+        actor_loss = self.actor_loss(batch.obs, act, log_prob, alpha)
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        polyak_update(self.critic, self.critic_target, self.cfg.tau)
+        metrics.update(
+            critic_loss=loss.detach(), actor_loss=actor_loss.detach(), alpha=alpha,
+            alpha_loss=alpha_loss.detach(), entropy=-log_prob.detach().mean(),
+        )
+        return metrics
+
+    def extra_state(self) -> dict:
+        opts = {k: getattr(self, k).state_dict() for k in ("actor_opt", "critic_opt", "alpha_opt")}
+        return {**super().extra_state(), **opts}
+
+    def load_extra_state(self, state: dict) -> None:
+        super().load_extra_state(state)
+        for k in ("actor_opt", "critic_opt", "alpha_opt"):
+            if k in state:
+                getattr(self, k).load_state_dict(state[k])

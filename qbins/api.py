@@ -1,0 +1,88 @@
+"""The Python API: everything the CLI does is one call here.
+
+    import qbins
+    run = qbins.train("ce", "Pendulum-v1", seed=1, steps=20_000, out="runs/ce")
+    run = qbins.load("runs/ce")
+    action = run.predict(obs)            # in the env's own action bounds
+    returns = run.evaluate(episodes=100)  # deterministic test episodes
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from qbins import io
+from qbins.agents import Agent, build_agent
+from qbins.config import Config, resolve
+from qbins.envs import make_env
+from qbins.errors import QbinsError
+from qbins.evaluation import evaluate_agent
+from qbins.loop import TEST_SEED_OFFSET
+from qbins.loop import train as _train
+
+
+@dataclass
+class Run:
+    """A trained agent with its config, summary and (if saved) run directory."""
+
+    config: Config
+    agent: Agent
+    summary: dict[str, Any]
+    path: Path | None = None
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Action for ``obs`` in the env's action bounds (like SB3's ``predict``, without state)."""
+        low, high = self.action_bounds
+        a = self.agent.act(obs, deterministic=deterministic)
+        return low + (a + 1.0) * 0.5 * (high - low)
+
+    @cached_property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of the env's own action space."""
+        env = make_env(self.config.env)
+        space = env.unwrapped.action_space
+        env.close()
+        return space.low, space.high
+
+    def evaluate(self, episodes: int = 100, seed: int | None = None) -> np.ndarray:
+        """Returns of ``episodes`` deterministic test episodes."""
+        if episodes <= 0:
+            raise QbinsError(f"episodes={episodes} is invalid: must be a positive integer")
+        seed = self.config.seed + TEST_SEED_OFFSET if seed is None else seed
+        return evaluate_agent(self.agent, self.config.env, episodes, seed)
+
+
+def make_config(agent: str = "ce", env: str = "Pendulum-v1", **overrides: Any) -> Config:
+    """Resolved config: field defaults < agent defaults < task preset (Table 2) < ``overrides``."""
+    return resolve(agent, env, overrides)
+
+
+def train(agent: str | Config = "ce", env: str = "Pendulum-v1", out: str | Path | None = None,
+          progress: bool | None = False, **overrides: Any) -> Run:
+    """Train an agent (name or full Config) and return the Run; writes ``out`` if given."""
+    cfg = agent if isinstance(agent, Config) else make_config(agent, env, **overrides)
+    summary, trained = _train(cfg, out, progress=progress)
+    return Run(cfg, trained, summary, Path(out) if out is not None else None)
+
+
+def load(run_dir: str | Path) -> Run:
+    """Load a run directory written by ``train`` (config.json, checkpoint.pt, summary.json)."""
+    path = Path(run_dir)
+    ckpt_path = path / "checkpoint.pt"
+    if not path.is_dir():
+        raise QbinsError(f"run directory {str(path)!r} does not exist")
+    if not ckpt_path.is_file():
+        raise QbinsError(f"run directory {str(path)!r} has no checkpoint.pt: is it a finished qbins run?")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    cfg = Config.from_dict(ckpt["config"]).replace(device="cpu")
+    agent = build_agent(cfg, ckpt["obs_dim"], ckpt["act_dim"])
+    agent.load_state_dict(ckpt["state_dict"])
+    agent.load_extra_state(ckpt["extra_state"])
+    summary = io.read_json(path / "summary.json") if (path / "summary.json").is_file() else {}
+    return Run(cfg, agent, summary, path)

@@ -1,0 +1,80 @@
+"""Replay buffer on preallocated tensors, with episodic discounted return-to-go for lower bounds.
+
+``terminated`` (the MDP ended: no bootstrap) is kept apart from truncation (time limit: the
+real final observation is stored and bootstrapped from). When an episode ends with
+``terminated`` its discounted return-to-go G_t = sum_k gamma^k r_{t+k} is written for each of
+its transitions (spec: "Q-value lower bound", episodic); every other transition has -inf.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from scipy.signal import lfilter
+from torch import Tensor
+
+
+class Batch(NamedTuple):
+    obs: Tensor  # (B, O)
+    act: Tensor  # (B, A)
+    reward: Tensor  # (B,)
+    next_obs: Tensor  # (B, O)
+    terminated: Tensor  # (B,) float, 1 = terminal
+    return_to_go: Tensor  # (B,) episodic lower bound, -inf where unknown
+
+
+def discounted_return_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = r_t + gamma G_{t+1}, G_T = r_T (reverse discounted cumulative sum)."""
+    return lfilter([1.0], [1.0, -gamma], rewards[::-1].astype(np.float64))[::-1]
+
+
+class ReplayBuffer:
+    """Ring buffer of transitions stored as torch tensors on ``device``."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, gamma: float, device: str | torch.device = "cpu"):
+        self.capacity, self.gamma, self.device = capacity, gamma, torch.device(device)
+        z = dict(dtype=torch.float32, device=self.device)
+        self.obs = torch.zeros(capacity, obs_dim, **z)
+        self.next_obs = torch.zeros(capacity, obs_dim, **z)
+        self.act = torch.zeros(capacity, act_dim, **z)
+        self.reward = torch.zeros(capacity, **z)
+        self.terminated = torch.zeros(capacity, **z)
+        self.return_to_go = torch.full((capacity,), -float("inf"), **z)
+        self.ptr = 0
+        self.size = 0
+        self._episode_rewards: list[float] = []
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs, act, reward: float, next_obs, terminated: bool) -> None:
+        i = self.ptr
+        self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
+        self.act[i] = torch.as_tensor(act, dtype=torch.float32)
+        self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.reward[i] = float(reward)
+        self.terminated[i] = float(terminated)
+        self.return_to_go[i] = -float("inf")
+        self._episode_rewards.append(float(reward))
+        self.ptr = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def end_episode(self, terminated: bool) -> None:
+        """Close the current episode; if it terminated, store its discounted return-to-go."""
+        rewards = np.asarray(self._episode_rewards[-self.capacity :])
+        self._episode_rewards = []
+        if not terminated or rewards.size == 0:
+            return
+        g = torch.as_tensor(discounted_return_to_go(rewards, self.gamma), dtype=torch.float32)
+        start = (self.ptr - rewards.size) % self.capacity
+        idx = (torch.arange(rewards.size) + start) % self.capacity
+        self.return_to_go[idx.to(self.device)] = g.to(self.device)
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device="cpu").to(self.device)
+        return Batch(
+            self.obs[idx], self.act[idx], self.reward[idx], self.next_obs[idx],
+            self.terminated[idx], self.return_to_go[idx],
+        )

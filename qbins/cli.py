@@ -1,0 +1,108 @@
+"""Command line: ``qbins train | evaluate`` (more subcommands join as they are built)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+from qbins.errors import QbinsError
+
+
+def _train(args: argparse.Namespace) -> int:
+    from qbins import api
+    from qbins.agents import build_agent
+    from qbins.config import parse_sets
+    from qbins.envs import dims, make_env
+
+    overrides = parse_sets(args.set)
+    for key in ("seed", "steps"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    if args.no_eval:
+        overrides.update(eval_every=0, test_episodes=0)
+    if not args.dry_run and overrides.get("steps", 1) <= 0:
+        raise QbinsError(f"--steps {overrides['steps']} is invalid: must be a positive integer")
+    cfg = api.make_config(args.agent, args.env, **overrides)
+    env = make_env(cfg.env)  # validates the env id and action space before anything is written
+    obs_dim, act_dim = dims(env)
+    env.close()
+    if args.dry_run:
+        agent = build_agent(cfg, obs_dim, act_dim)
+        print(agent.actor)
+        print(agent.critic)
+        print(json.dumps({"agent": cfg.agent, "env": cfg.env, "params_actor": agent.params_actor(),
+                          "params_critic": agent.params_critic(),
+                          "params_total": agent.params_actor() + agent.params_critic()}, indent=2))
+        return 0
+    if args.out is None:
+        raise QbinsError("--out is required: the run directory to write")
+    run = api.train(cfg, out=args.out, progress=True)
+    s = run.summary
+    print(json.dumps({k: v for k, v in s.items() if k != "torch_version"}, indent=2))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from qbins import api, io
+
+    if args.episodes <= 0:
+        raise QbinsError(f"--episodes {args.episodes} is invalid: must be a positive integer")
+    run = api.load(args.run_dir)
+    returns = run.evaluate(args.episodes, seed=args.seed)
+    result = {"run_dir": str(run.path), "agent": run.config.agent, "env": run.config.env,
+              "episodes": int(returns.size), "return_mean": float(returns.mean()),
+              "return_std": float(returns.std()), "returns": [float(r) for r in returns]}
+    io.write_json(Path(args.run_dir) / "evaluation.json", result)
+    print(json.dumps({k: v for k, v in result.items() if k != "returns"}, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from qbins import __version__
+    from qbins.agents import AGENTS
+    from qbins.config import field_help
+
+    p = argparse.ArgumentParser(prog="qbins", description="Classification critics for continuous-control RL.")
+    p.add_argument("--version", action="version", version=f"qbins {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    keys = "\n".join(f"  {k:18s} {h}" for k, h in field_help().items())
+    t = sub.add_parser("train", help="train one agent on one task", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog=f"--set keys:\n{keys}")
+    t.add_argument("--agent", default="ce", help=f"one of: {', '.join(AGENTS)} (default ce)")
+    t.add_argument("--env", default="Pendulum-v1", help="Gymnasium id with a Box action space")
+    t.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
+    t.add_argument("--steps", type=int, default=None, help="env steps (default: the task preset's budget)")
+    t.add_argument("--out", default=None, help="run directory to write")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
+    t.add_argument("--no-eval", action="store_true", help="skip periodic and final evaluation (for timing)")
+    t.add_argument("--dry-run", action="store_true", help="print the networks and parameter counts, do not train")
+    t.set_defaults(func=_train)
+
+    e = sub.add_parser("evaluate", help="run deterministic test episodes of a trained run")
+    e.add_argument("run_dir")
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--seed", type=int, default=None, help="seed of the first test episode")
+    e.set_defaults(func=_evaluate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    warnings.simplefilter("default")
+    try:
+        return args.func(args)
+    except QbinsError as e:
+        print(f"qbins: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("qbins: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""Typed, frozen run configuration, per-task presets (the paper's Table 2) and ``--set`` parsing.
+
+One flat config holds the run settings and every agent's hyperparameters: an agent reads the
+fields it uses and ignores the others (``qbins.agents.AGENTS[name].uses`` lists them). A config
+is resolved in layers: field defaults < agent defaults < task preset < user overrides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args, get_origin
+
+from qbins.errors import QbinsError
+
+LowerBound = Literal["none", "vmin", "episodic"]
+Exploration = Literal["gaussian", "ou"]
+Fusion = Literal["interpolated", "kalman"]
+
+
+def _f(default: Any, help: str) -> Any:
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything one training run needs. Every field has a help string (``qbins train --help-set``)."""
+
+    agent: str = _f("ce", "agent name: ce, kl, sac, td3, ctd4")
+    env: str = _f("Pendulum-v1", "Gymnasium id of a task with a Box action space")
+    seed: int = _f(1, "seed for torch, numpy, the env and its action space")
+    steps: int = _f(20_000, "environment steps of training")
+    warmup_steps: int = _f(1_000, "initial steps with uniformly random actions, no updates")
+    eval_every: int = _f(2_000, "evaluate the deterministic policy every N steps (0: never)")
+    eval_episodes: int = _f(10, "episodes per periodic evaluation")
+    test_episodes: int = _f(100, "episodes of the final deterministic test (0: skip)")
+    device: str = _f("cpu", "torch device: cpu, cuda, cuda:0, ...")
+    hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
+    actor_lr: float = _f(3e-4, "actor Adam learning rate (Table 2)")
+    critic_lr: float = _f(3e-4, "critic Adam learning rate (Table 2)")
+    gamma: float = _f(0.99, "discount factor")
+    tau: float = _f(0.005, "Polyak rate of the target networks")
+    batch_size: int = _f(256, "minibatch size")
+    buffer_size: int = _f(1_000_000, "replay buffer capacity")
+    num_atoms: int = _f(51, "categorical critic: number of atoms K")
+    v_min: float = _f(-1000.0, "lowest atom / lower bound 'vmin' (Table 2, per task)")
+    v_max: float = _f(1000.0, "highest atom (Table 2, per task)")
+    lower_bound: LowerBound = _f("none", "Q-target lower bound: none, vmin, episodic")
+    exploration: Exploration = _f("gaussian", "action noise of deterministic actors: gaussian, ou")
+    exploration_noise: float = _f(0.1, "std of the exploration noise, in [-1, 1] action units")
+    policy_delay: int = _f(1, "actor and target updates every N critic updates")
+    target_noise: float = _f(0.0, "target policy smoothing noise std (0: none)")
+    noise_clip: float = _f(0.5, "clip of the target smoothing noise")
+    n_critics: int = _f(1, "ensemble size of the critic")
+    fusion: Fusion = _f("interpolated", "CTD4 Kalman fusion: interpolated, kalman")
+    alpha_lr: float = _f(3e-4, "SAC temperature learning rate")
+    init_alpha: float = _f(1.0, "SAC initial temperature")
+    target_entropy: float | None = _f(None, "SAC target entropy (None: -|A|)")
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            allowed = _literal_values(f.name)
+            if allowed and getattr(self, f.name) not in allowed:
+                raise QbinsError(f"{f.name}={getattr(self, f.name)!r} is invalid: allowed {', '.join(allowed)}")
+        positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics"]
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
+        for name in ["steps", "warmup_steps", "eval_every", "test_episodes"]:
+            if getattr(self, name) < 0:
+                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
+        if self.num_atoms < 2:
+            raise QbinsError(f"num_atoms={self.num_atoms} is invalid: need at least 2")
+        if not self.v_min < self.v_max:
+            raise QbinsError(f"v_min={self.v_min} >= v_max={self.v_max}: v_min must be < v_max")
+        if not 0.0 < self.gamma <= 1.0:
+            raise QbinsError(f"gamma={self.gamma} is invalid: allowed 0 < gamma <= 1")
+        if not 0.0 < self.tau <= 1.0:
+            raise QbinsError(f"tau={self.tau} is invalid: allowed 0 < tau <= 1")
+        for name in ["actor_lr", "critic_lr", "alpha_lr", "init_alpha"]:
+            if not getattr(self, name) > 0:
+                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be > 0")
+        for name in ["exploration_noise", "target_noise", "noise_clip"]:
+            if getattr(self, name) < 0:
+                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise QbinsError(f"hidden={self.hidden} is invalid: need one or more positive sizes")
+        if self.buffer_size < self.batch_size:
+            raise QbinsError(f"buffer_size={self.buffer_size} is smaller than batch_size={self.batch_size}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Config:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise QbinsError(f"unknown config keys {unknown}: allowed {', '.join(sorted(known))}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+    def replace(self, **changes: Any) -> Config:
+        return dataclasses.replace(self, **changes)
+
+
+def _hints() -> dict[str, Any]:
+    return typing.get_type_hints(Config)
+
+
+def _literal_values(name: str) -> tuple[str, ...]:
+    t = _hints()[name]
+    return get_args(t) if get_origin(t) is Literal else ()
+
+
+def field_help() -> dict[str, str]:
+    """Field name -> help string."""
+    return {f.name: f.metadata["help"] for f in dataclasses.fields(Config)}
+
+
+def parse_value(key: str, text: str) -> Any:
+    """Parse ``text`` as the type of config field ``key``; raise QbinsError naming both."""
+    hints = _hints()
+    if key not in hints:
+        raise QbinsError(f"unknown config key {key!r}: allowed {', '.join(sorted(hints))}")
+    t = hints[key]
+    try:
+        if get_origin(t) is Literal:
+            return text
+        if t is bool:
+            if text.lower() in ("1", "true", "yes"):
+                return True
+            if text.lower() in ("0", "false", "no"):
+                return False
+            raise ValueError
+        if t == (float | None):
+            return None if text.lower() in ("none", "null", "") else float(text)
+        if t == tuple[int, ...]:
+            return tuple(int(x) for x in text.split(",") if x.strip())
+        if t is int:
+            f = float(text)
+            if f != int(f):
+                raise ValueError
+            return int(f)
+        return t(text)
+    except ValueError:
+        name = getattr(t, "__name__", str(t))
+        raise QbinsError(f"{key}={text!r} is invalid: expected {name}") from None
+
+
+def parse_sets(items: list[str] | None) -> dict[str, Any]:
+    """Parse ``["KEY=VALUE", ...]`` into typed overrides."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise QbinsError(f"--set {item!r} is invalid: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        out[key.strip()] = parse_value(key.strip(), value.strip())
+    return out
+
+
+# Table 2 of the paper, plus a step budget (RL Zoo's), warm-up and evaluation cadence per task.
+# MountainCarContinuous: Gaussian noise 0.1 rarely finds the goal; RL Zoo uses OU noise with
+# sigma 0.5 for TD3, so the preset gives every deterministic-actor agent the same.
+PRESETS: dict[str, dict[str, Any]] = {
+    "Pendulum-v1": dict(v_min=-1000.0, v_max=0.0, steps=20_000, warmup_steps=1_000, eval_every=2_000),
+    "MountainCarContinuous-v0": dict(
+        v_min=-200.0, v_max=100.0, steps=50_000, warmup_steps=1_000, eval_every=5_000,
+        exploration="ou", exploration_noise=0.5,
+    ),
+    "LunarLanderContinuous-v3": dict(
+        v_min=-500.0, v_max=500.0, steps=500_000, warmup_steps=10_000, eval_every=20_000
+    ),
+    "BipedalWalker-v3": dict(v_min=-100.0, v_max=400.0, steps=500_000, warmup_steps=10_000, eval_every=20_000),
+}
+
+
+def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Config:
+    """Config for ``agent`` on ``env``: defaults < agent defaults < task preset < ``overrides``."""
+    from qbins.agents import get_agent_spec
+    from qbins.envs import canonical_env_id
+
+    spec = get_agent_spec(agent)
+    env = canonical_env_id(env)
+    values: dict[str, Any] = {"agent": agent, "env": env}
+    values.update(spec.defaults)
+    values.update(PRESETS.get(env, {}))
+    values.update(overrides or {})
+    values["agent"], values["env"] = agent, canonical_env_id(values.get("env", env))
+    return Config.from_dict(values)
+
+
+def load_config(path: str) -> Config:
+    with open(path) as fh:
+        return Config.from_dict(json.load(fh))

@@ -1,0 +1,1 @@
+"""Pure maths: categorical projection and losses, Gaussian fusion, Polyak averaging."""

@@ -1,0 +1,48 @@
+"""Atomic file writes: write to a temporary name in the same folder, then rename."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+
+
+def _atomic(path: Path, write) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, obj: Any) -> None:
+    def w(tmp):
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=2, sort_keys=False)
+            fh.write("\n")
+
+    _atomic(Path(path), w)
+
+
+def write_csv(path, df: pd.DataFrame) -> None:
+    _atomic(Path(path), lambda tmp: df.to_csv(tmp, index=False))
+
+
+def write_torch(path, obj: Any) -> None:
+    _atomic(Path(path), lambda tmp: torch.save(obj, tmp))
+
+
+def read_json(path) -> Any:
+    with open(path) as fh:
+        return json.load(fh)

@@ -1,0 +1,59 @@
+"""Networks: MLPs and batched ensembles (twin / N critics in one module, one matmul per layer)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: (E, B, I) -> (E, B, O).
+
+    Each member is initialised like ``nn.Linear`` (uniform in +-1/sqrt(I)), independently.
+    """
+
+    def __init__(self, members: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleMLP(nn.Module):
+    """E MLPs with ReLU hidden layers evaluated together: (B, I) or (E, B, I) -> (E, B, O)."""
+
+    def __init__(self, members: int, in_features: int, out_features: int, hidden: Sequence[int]):
+        super().__init__()
+        self.members = members
+        sizes = [in_features, *hidden, out_features]
+        self.layers = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.members, -1, -1)  # (E, B, I)
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+def mlp(in_features: int, out_features: int, hidden: Sequence[int]) -> nn.Sequential:
+    """Plain MLP with ReLU hidden layers."""
+    sizes = [in_features, *hidden]
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    layers.append(nn.Linear(sizes[-1], out_features))
+    return nn.Sequential(*layers)
+
+
+def count_params(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
