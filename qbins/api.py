@@ -1,10 +1,10 @@
 """The Python API: everything the CLI does is one call here.
 
-    import qbins
-    run = qbins.train("ce", "Pendulum-v1", seed=1, steps=20_000, out="runs/ce")
-    run = qbins.load("runs/ce")
-    action = run.predict(obs)            # in the env's own action bounds
-    returns = run.evaluate(episodes=100)  # deterministic test episodes
+import qbins
+run = qbins.train("ce", "Pendulum-v1", seed=1, steps=20_000, out="runs/ce")
+run = qbins.load("runs/ce")
+action = run.predict(obs)            # in the env's own action bounds
+returns = run.evaluate(episodes=100)  # deterministic test episodes
 """
 
 from __future__ import annotations
@@ -63,8 +63,13 @@ def make_config(agent: str = "ce", env: str = "Pendulum-v1", **overrides: Any) -
     return resolve(agent, env, overrides)
 
 
-def train(agent: str | Config = "ce", env: str = "Pendulum-v1", out: str | Path | None = None,
-          progress: bool | None = False, **overrides: Any) -> Run:
+def train(
+    agent: str | Config = "ce",
+    env: str = "Pendulum-v1",
+    out: str | Path | None = None,
+    progress: bool | None = False,
+    **overrides: Any,
+) -> Run:
     """Train an agent (name or full Config) and return the Run; writes ``out`` if given."""
     cfg = agent if isinstance(agent, Config) else make_config(agent, env, **overrides)
     summary, trained = _train(cfg, out, progress=progress)

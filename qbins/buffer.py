@@ -27,7 +27,7 @@ class Batch(NamedTuple):
 
 def discounted_return_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     """G_t = r_t + gamma G_{t+1}, G_T = r_T (reverse discounted cumulative sum)."""
-    return lfilter([1.0], [1.0, -gamma], rewards[::-1].astype(np.float64))[::-1]
+    return np.ascontiguousarray(lfilter([1.0], [1.0, -gamma], rewards[::-1].astype(np.float64))[::-1])
 
 
 class ReplayBuffer:
@@ -75,6 +75,10 @@ class ReplayBuffer:
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         idx = torch.randint(0, self.size, (batch_size,), generator=generator, device="cpu").to(self.device)
         return Batch(
-            self.obs[idx], self.act[idx], self.reward[idx], self.next_obs[idx],
-            self.terminated[idx], self.return_to_go[idx],
+            self.obs[idx],
+            self.act[idx],
+            self.reward[idx],
+            self.next_obs[idx],
+            self.terminated[idx],
+            self.return_to_go[idx],
         )

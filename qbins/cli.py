@@ -33,9 +33,18 @@ def _train(args: argparse.Namespace) -> int:
         agent = build_agent(cfg, obs_dim, act_dim)
         print(agent.actor)
         print(agent.critic)
-        print(json.dumps({"agent": cfg.agent, "env": cfg.env, "params_actor": agent.params_actor(),
-                          "params_critic": agent.params_critic(),
-                          "params_total": agent.params_actor() + agent.params_critic()}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "agent": cfg.agent,
+                    "env": cfg.env,
+                    "params_actor": agent.params_actor(),
+                    "params_critic": agent.params_critic(),
+                    "params_total": agent.params_actor() + agent.params_critic(),
+                },
+                indent=2,
+            )
+        )
         return 0
     if args.out is None:
         raise QbinsError("--out is required: the run directory to write")
@@ -52,9 +61,15 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise QbinsError(f"--episodes {args.episodes} is invalid: must be a positive integer")
     run = api.load(args.run_dir)
     returns = run.evaluate(args.episodes, seed=args.seed)
-    result = {"run_dir": str(run.path), "agent": run.config.agent, "env": run.config.env,
-              "episodes": int(returns.size), "return_mean": float(returns.mean()),
-              "return_std": float(returns.std()), "returns": [float(r) for r in returns]}
+    result = {
+        "run_dir": str(run.path),
+        "agent": run.config.agent,
+        "env": run.config.env,
+        "episodes": int(returns.size),
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "returns": [float(r) for r in returns],
+    }
     io.write_json(Path(args.run_dir) / "evaluation.json", result)
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}, indent=2))
     return 0
@@ -70,8 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     keys = "\n".join(f"  {k:18s} {h}" for k, h in field_help().items())
-    t = sub.add_parser("train", help="train one agent on one task", formatter_class=argparse.RawDescriptionHelpFormatter,
-                       epilog=f"--set keys:\n{keys}")
+    t = sub.add_parser(
+        "train",
+        help="train one agent on one task",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=f"--set keys:\n{keys}",
+    )
     t.add_argument("--agent", default="ce", help=f"one of: {', '.join(AGENTS)} (default ce)")
     t.add_argument("--env", default="Pendulum-v1", help="Gymnasium id with a Box action space")
     t.add_argument("--seed", type=int, default=None, help="random seed (default 1)")

@@ -37,6 +37,7 @@ class Config:
     eval_episodes: int = _f(10, "episodes per periodic evaluation")
     test_episodes: int = _f(100, "episodes of the final deterministic test (0: skip)")
     device: str = _f("cpu", "torch device: cpu, cuda, cuda:0, ...")
+    threads: int = _f(0, "torch intra-op threads (0: torch's default; 1 per process when several run)")
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
     actor_lr: float = _f(3e-4, "actor Adam learning rate (Table 2)")
     critic_lr: float = _f(3e-4, "critic Adam learning rate (Table 2)")
@@ -68,7 +69,7 @@ class Config:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
-        for name in ["steps", "warmup_steps", "eval_every", "test_episodes"]:
+        for name in ["steps", "warmup_steps", "eval_every", "test_episodes", "threads"]:
             if getattr(self, name) < 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if self.num_atoms < 2:
@@ -171,12 +172,15 @@ def parse_sets(items: list[str] | None) -> dict[str, Any]:
 PRESETS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(v_min=-1000.0, v_max=0.0, steps=20_000, warmup_steps=1_000, eval_every=2_000),
     "MountainCarContinuous-v0": dict(
-        v_min=-200.0, v_max=100.0, steps=50_000, warmup_steps=1_000, eval_every=5_000,
-        exploration="ou", exploration_noise=0.5,
+        v_min=-200.0,
+        v_max=100.0,
+        steps=50_000,
+        warmup_steps=1_000,
+        eval_every=5_000,
+        exploration="ou",
+        exploration_noise=0.5,
     ),
-    "LunarLanderContinuous-v3": dict(
-        v_min=-500.0, v_max=500.0, steps=500_000, warmup_steps=10_000, eval_every=20_000
-    ),
+    "LunarLanderContinuous-v3": dict(v_min=-500.0, v_max=500.0, steps=500_000, warmup_steps=10_000, eval_every=20_000),
     "BipedalWalker-v3": dict(v_min=-100.0, v_max=400.0, steps=500_000, warmup_steps=10_000, eval_every=20_000),
 }
 

@@ -28,7 +28,9 @@ def _bound(y: Tensor, lower_bound: Tensor | None) -> Tensor:
 class ScalarCritic(nn.Module):
     """E scalar Q-networks (SAC, TD3): MSE to min_j Q_target_j, as in Fujimoto et al. 2018."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden, members: int = 2, actor_reduce: Literal["first", "min"] = "first"):
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden, members: int = 2, actor_reduce: Literal["first", "min"] = "first"
+    ):
         super().__init__()
         self.net = EnsembleMLP(members, obs_dim + act_dim, 1, hidden)
         self.actor_reduce = actor_reduce
@@ -56,7 +58,9 @@ class ScalarCritic(nn.Module):
 class CategoricalCritic(nn.Module):
     """Classification critic (Kim 2025, Alg. 1): K logits over fixed atoms, CE or KL loss."""
 
-    def __init__(self, obs_dim, act_dim, hidden, v_min: float, v_max: float, num_atoms: int, loss: Literal["ce", "kl"] = "ce"):
+    def __init__(
+        self, obs_dim, act_dim, hidden, v_min: float, v_max: float, num_atoms: int, loss: Literal["ce", "kl"] = "ce"
+    ):
         super().__init__()
         self.net = EnsembleMLP(1, obs_dim + act_dim, num_atoms, hidden)
         self.register_buffer("atoms", cat.support(v_min, v_max, num_atoms))

@@ -31,6 +31,14 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed)
 
 
+def set_threads(threads: int) -> None:
+    """Limit torch's intra-op threads; also flush denormals to zero (Adam moments of dead ReLUs
+    decay into subnormal floats, which are many times slower on CPUs)."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+
+
 class _Progress:
     """tqdm bar on a terminal, a plain line every ~5% otherwise."""
 
@@ -56,7 +64,11 @@ class _Progress:
         elif step % self.every == 0 or step == self.total:
             rate = step / max(time.perf_counter() - self.t0, 1e-9)
             ret = "n/a" if last_return is None else f"{last_return:.1f}"
-            print(f"{self.label} step {step}/{self.total} {rate:.0f} steps/s last_return {ret}", file=sys.stderr, flush=True)
+            print(
+                f"{self.label} step {step}/{self.total} {rate:.0f} steps/s last_return {ret}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -80,6 +92,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     """
     out = Path(out) if out is not None else None
     seed_everything(cfg.seed)
+    set_threads(cfg.threads)
     env = make_env(cfg.env, seed=cfg.seed)
     eval_env = make_env(cfg.env)
     obs_dim, act_dim = dims(env)
@@ -151,7 +164,11 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     if cfg.test_episodes > 0:
         test = run_episodes(agent, eval_env, cfg.test_episodes, cfg.seed + TEST_SEED_OFFSET)
         for i, r in enumerate(test):
-            rows.append(dict(split="test", step=cfg.steps, episode=i + 1, wall_time_s=train_time, metric="return", value=float(r)))
+            rows.append(
+                dict(
+                    split="test", step=cfg.steps, episode=i + 1, wall_time_s=train_time, metric="return", value=float(r)
+                )
+            )
     env.close()
     eval_env.close()
 
@@ -172,7 +189,10 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         "torch_version": torch.__version__,
     }
     if out is not None:
-        io.write_csv(out / "metrics.csv", pd.DataFrame(rows, columns=["split", "step", "episode", "wall_time_s", "metric", "value"]))
+        io.write_csv(
+            out / "metrics.csv",
+            pd.DataFrame(rows, columns=["split", "step", "episode", "wall_time_s", "metric", "value"]),
+        )
         io.write_torch(out / "checkpoint.pt", checkpoint(agent, cfg))
         io.write_json(out / "summary.json", summary)
     if tb is not None:

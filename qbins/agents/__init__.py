@@ -47,8 +47,12 @@ def _sac(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
 
 _DELAYED = dict(policy_delay=2, target_noise=0.2, noise_clip=0.5)
 AGENTS: dict[str, AgentSpec] = {
-    "ce": AgentSpec("ce", "Kim 2025 (StopRegressing-CE)", _classification("ce"), dict(n_critics=1, policy_delay=1, target_noise=0.0)),
-    "kl": AgentSpec("kl", "Kim 2025 (StopRegressing-KL)", _classification("kl"), dict(n_critics=1, policy_delay=1, target_noise=0.0)),
+    "ce": AgentSpec(
+        "ce", "Kim 2025 (StopRegressing-CE)", _classification("ce"), dict(n_critics=1, policy_delay=1, target_noise=0.0)
+    ),
+    "kl": AgentSpec(
+        "kl", "Kim 2025 (StopRegressing-KL)", _classification("kl"), dict(n_critics=1, policy_delay=1, target_noise=0.0)
+    ),
     "sac": AgentSpec("sac", "Haarnoja et al. 2018 (SAC v2)", _sac, dict(n_critics=2, policy_delay=1, target_noise=0.0)),
     "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", _td3, dict(n_critics=2, **_DELAYED)),
     "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", _ctd4, dict(n_critics=3, **_DELAYED)),

@@ -99,7 +99,11 @@ class DeterministicAgent(Agent):
         return metrics
 
     def extra_state(self) -> dict:
-        return {**super().extra_state(), "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict()}
+        return {
+            **super().extra_state(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+        }
 
     def load_extra_state(self, state: dict) -> None:
         super().load_extra_state(state)

@@ -43,8 +43,13 @@ class SACAgent(Agent):
         with torch.no_grad():
             next_act, next_log_prob = self.actor.sample(batch.next_obs)
             target = self.critic_target.target(
-                batch.next_obs, next_act, batch.reward, batch.terminated, self.cfg.gamma,
-                lower_bound_tensor(self.cfg, batch), next_bonus=-alpha * next_log_prob,
+                batch.next_obs,
+                next_act,
+                batch.reward,
+                batch.terminated,
+                self.cfg.gamma,
+                lower_bound_tensor(self.cfg, batch),
+                next_bonus=-alpha * next_log_prob,
             )
         return self.critic.loss(batch.obs, batch.act, target)
 
@@ -76,8 +81,11 @@ class SACAgent(Agent):
         self.actor_opt.step()
         polyak_update(self.critic, self.critic_target, self.cfg.tau)
         metrics.update(
-            critic_loss=loss.detach(), actor_loss=actor_loss.detach(), alpha=alpha,
-            alpha_loss=alpha_loss.detach(), entropy=-log_prob.detach().mean(),
+            critic_loss=loss.detach(),
+            actor_loss=actor_loss.detach(),
+            alpha=alpha,
+            alpha_loss=alpha_loss.detach(),
+            entropy=-log_prob.detach().mean(),
         )
         return metrics
 

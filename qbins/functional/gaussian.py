@@ -39,8 +39,4 @@ def gaussian_kl(mu_p: Tensor, sigma_p: Tensor, mu_q: Tensor, sigma_q: Tensor) ->
 
     = log(sigma_q / sigma_p) + (sigma_p^2 + (mu_p - mu_q)^2) / (2 sigma_q^2) - 1/2.
     """
-    return (
-        torch.log(sigma_q / sigma_p)
-        + (sigma_p.square() + (mu_p - mu_q).square()) / (2.0 * sigma_q.square())
-        - 0.5
-    )
+    return torch.log(sigma_q / sigma_p) + (sigma_p.square() + (mu_p - mu_q).square()) / (2.0 * sigma_q.square()) - 0.5

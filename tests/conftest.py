@@ -1,0 +1,34 @@
+import warnings
+
+import pytest
+import torch
+
+import qbins
+
+
+@pytest.fixture
+def tiny():
+    """Overrides for a fast training run on Pendulum (small nets, short warm-up)."""
+    return dict(
+        steps=400,
+        warmup_steps=100,
+        batch_size=32,
+        hidden=(32, 32),
+        eval_every=200,
+        eval_episodes=1,
+        test_episodes=2,
+        buffer_size=1000,
+    )
+
+
+def pytest_configure(config):
+    torch.set_num_threads(1)  # tests share 2 cores with each other and with background jobs
+    warnings.filterwarnings("ignore", message=".*precision lowered.*")
+
+
+@pytest.fixture
+def train_tiny(tiny):
+    def run(agent="ce", env="Pendulum-v1", out=None, **kw):
+        return qbins.train(agent, env, out=out, **{**tiny, **kw})
+
+    return run

@@ -1,0 +1,112 @@
+"""Agents: gradient identities and isolation, determinism, parameter counts."""
+
+import pytest
+import torch
+
+import qbins
+from qbins.agents import AGENTS, build_agent
+from qbins.buffer import Batch
+
+B, OBS, ACT = 16, 3, 1
+
+
+def batch(seed=0, obs=OBS, act=ACT):
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randn(B, obs, generator=g),
+        act=torch.rand(B, act, generator=g) * 2 - 1,
+        reward=-10 * torch.rand(B, generator=g),
+        next_obs=torch.randn(B, obs, generator=g),
+        terminated=(torch.rand(B, generator=g) < 0.3).float(),
+        return_to_go=torch.where(torch.rand(B, generator=g) < 0.5, -500.0, -float("inf")),
+    )
+
+
+def agent(name, **kw):
+    torch.manual_seed(0)
+    cfg = qbins.make_config(name, "Pendulum-v1", hidden=(32, 32), **kw)
+    return build_agent(cfg, OBS, ACT)
+
+
+def test_ce_and_kl_gradients_identical():
+    ce, kl = agent("ce"), agent("kl")
+    kl.load_state_dict(ce.state_dict())
+    b = batch()
+    grads = []
+    for a in (ce, kl):
+        loss, _ = a.critic_loss(b)
+        a.critic.zero_grad()
+        loss.backward()
+        grads.append([p.grad.clone() for p in a.critic.parameters()])
+    for g_ce, g_kl in zip(*grads):
+        assert torch.allclose(g_ce, g_kl, atol=1e-7, rtol=0)
+    # but the losses differ by the target's entropy (> 0)
+    assert ce.critic_loss(b)[0] > kl.critic_loss(b)[0]
+
+
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_actor_loss_gives_critic_no_gradient(name):
+    a = agent(name)
+    b = batch()
+    if name == "sac":
+        act, logp = a.actor.sample(b.obs)
+        loss = a.actor_loss(b.obs, act, logp, a.log_alpha.exp().detach())
+    else:
+        loss = a.actor_loss(b.obs)
+    loss.backward()
+    assert all(p.grad is None for p in a.critic.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in a.actor.parameters())
+    assert all(p.requires_grad for p in a.critic.parameters())  # re-enabled afterwards
+
+
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_critic_loss_gives_actor_no_gradient(name):
+    a = agent(name)
+    b = batch()
+    loss = a.critic_loss(b, torch.tensor(0.1))[0] if name == "sac" else a.critic_loss(b)[0]
+    loss.backward()
+    assert all(p.grad is None for p in a.actor.parameters())
+    assert any(p.grad is not None for p in a.critic.parameters())
+
+
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_update_returns_detached_scalar_metrics(name):
+    a = agent(name)
+    metrics = a.update(batch())
+    assert "critic_loss" in metrics and "q_mean" in metrics
+    for k, v in metrics.items():
+        assert isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad, k
+
+
+def test_pendulum_parameter_counts():
+    # (3 + 1) -> 256 -> 256 -> out: 1,280 + 65,792 + 257 * out
+    counts = {n: build_agent(qbins.make_config(n, "Pendulum-v1"), OBS, ACT).params_critic() for n in AGENTS}
+    assert counts == {"ce": 80_179, "kl": 80_179, "sac": 134_658, "td3": 134_658, "ctd4": 403_974}
+    assert build_agent(qbins.make_config("ce", "Pendulum-v1"), OBS, ACT).params_actor() == 1_024 + 65_792 + 257
+
+
+def test_lower_bound_episodic_raises_scalar_target():
+    a = agent("td3", lower_bound="episodic")
+    b = batch()
+    with torch.no_grad():
+        y = a.critic_target.target(b.next_obs, a.actor_target(b.next_obs), b.reward, b.terminated, 0.99, b.return_to_go)
+        y0 = a.critic_target.target(b.next_obs, a.actor_target(b.next_obs), b.reward, b.terminated, 0.99, None)
+    assert torch.equal(y, torch.maximum(y0, b.return_to_go))
+
+
+def _params(a):
+    return torch.cat([p.detach().flatten() for p in a.parameters()])
+
+
+@pytest.mark.parametrize("name", list(AGENTS))
+def test_same_seed_same_run(name, train_tiny):
+    r1, r2 = train_tiny(name), train_tiny(name)
+    assert r1.summary["eval_return_mean"] == r2.summary["eval_return_mean"]
+    assert torch.equal(_params(r1.agent), _params(r2.agent))
+    r3 = train_tiny(name, seed=2)
+    assert not torch.equal(_params(r1.agent), _params(r3.agent))
+
+
+def test_ce_and_kl_train_identically(train_tiny):
+    ce, kl = train_tiny("ce"), train_tiny("kl")
+    assert torch.allclose(_params(ce.agent), _params(kl.agent), atol=1e-5)
