@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -75,6 +76,29 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study(args: argparse.Namespace) -> int:
+    from qbins.config import parse_sets
+    from qbins.study import expand, parse_seeds, run_study
+
+    specs = expand(
+        study=args.study, preset=args.preset, envs=args.envs, agents=args.agents,
+        seeds=parse_seeds(args.seeds) if args.seeds else None, steps=args.steps, sets=parse_sets(args.set),
+    )
+    out = args.out or f"runs/study-{args.preset or 'custom'}" + ("" if args.study == "main" else f"-{args.study}")
+    if args.dry_run:
+        for s in specs:
+            print(s.name)
+        print(f"{len(specs)} runs -> {out}")
+        return 0
+    t0 = time.perf_counter()
+    result = run_study(specs, out, executor=args.executor, workers=args.workers, address=args.address)
+    print(f"study: {len(specs)} runs in {out} ({time.perf_counter() - t0:.0f}s this invocation); index: {out}/results.csv")
+    if result.failed:
+        print(f"qbins: {len(result.failed)} runs failed (rerun to retry them): {', '.join(result.failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from qbins import __version__
     from qbins.agents import AGENTS
@@ -106,6 +130,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=None, help="seed of the first test episode")
     e.set_defaults(func=_evaluate)
+    from qbins.study import PRESETS, STUDIES
+
+    st = sub.add_parser("study", help="run a grid of (task, agent, seed) runs, resumable")
+    st.add_argument("--preset", choices=list(PRESETS), default=None, help="scale of the grid")
+    st.add_argument("--study", choices=list(STUDIES), default="main",
+                    help="main (agents as given), ablation (ce / sac+lower bound / ce+lower bound), batch_size")
+    st.add_argument("--envs", nargs="+", default=None, help="task ids (replace the preset's)")
+    st.add_argument("--agents", nargs="+", default=None, help="agents (replace the preset's)")
+    st.add_argument("--seeds", default=None, help="e.g. 1-30 or 1,2,5-7")
+    st.add_argument("--steps", type=int, default=None, help="steps per run (default: preset / task budget)")
+    st.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field in every run")
+    st.add_argument("--out", default=None, help="study directory (default runs/study-PRESET)")
+    st.add_argument("--executor", choices=["local", "ray"], default="local")
+    st.add_argument("--workers", type=int, default=None, help="local processes (default: number of cores)")
+    st.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    st.add_argument("--dry-run", action="store_true", help="list the runs, do not train")
+    st.set_defaults(func=_study)
     return p
 
 

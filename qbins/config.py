@@ -36,6 +36,7 @@ class Config:
     eval_every: int = _f(2_000, "evaluate the deterministic policy every N steps (0: never)")
     eval_episodes: int = _f(10, "episodes per periodic evaluation")
     test_episodes: int = _f(100, "episodes of the final deterministic test (0: skip)")
+    q_episodes: int = _f(10, "episodes whose first-half states measure Q-value accuracy at the end (0: skip)")
     device: str = _f("cpu", "torch device: cpu, cuda, cuda:0, ...")
     threads: int = _f(0, "torch intra-op threads (0: torch's default; 1 per process when several run)")
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
@@ -69,7 +70,7 @@ class Config:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
-        for name in ["steps", "warmup_steps", "eval_every", "test_episodes", "threads"]:
+        for name in ["steps", "warmup_steps", "eval_every", "test_episodes", "q_episodes", "threads"]:
             if getattr(self, name) < 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if self.num_atoms < 2:

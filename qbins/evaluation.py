@@ -27,3 +27,63 @@ def evaluate_agent(agent, env_id: str, episodes: int = 10, seed: int = 0) -> np.
         return run_episodes(agent, env, episodes, seed)
     finally:
         env.close()
+
+
+def rollout(agent, env, seed: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """One deterministic episode: (observations (T, O), rewards (T,))."""
+    obs, _ = env.reset(seed=seed)
+    observations, rewards = [], []
+    done = False
+    while not done:
+        observations.append(np.asarray(obs, dtype=np.float32))
+        obs, r, term, trunc, _ = env.step(agent.act(obs, deterministic=True))
+        rewards.append(float(r))
+        done = term or trunc
+    return np.stack(observations), np.asarray(rewards)
+
+
+def q_accuracy(agent, env, episodes: int, seed: int, gamma: float) -> dict[str, float]:
+    """Critic's Q(s, pi(s)) vs the Monte-Carlo discounted return of the deterministic policy.
+
+    Spec "Measurements" 4: states from the first half of each of ``episodes`` deterministic
+    episodes (the time-limit tail is counted as it is); error = pred - true. Returns MAE, bias,
+    variance of the error, the number of states, and for categorical critics the mean predicted
+    mass on the two edge atoms.
+    """
+    import torch
+
+    from qbins.buffer import discounted_return_to_go
+
+    states, returns = [], []
+    for ep in range(episodes):
+        obs, rewards = rollout(agent, env, seed + ep)
+        g = discounted_return_to_go(rewards, gamma)
+        half = max(len(rewards) // 2, 1)
+        states.append(obs[:half])
+        returns.append(g[:half])
+    s = torch.as_tensor(np.concatenate(states), device=agent.device)
+    true = np.concatenate(returns)
+    with torch.no_grad():
+        act = agent.actor(s)
+        pred = agent.critic.q_value(s, act).double().cpu().numpy()
+        out = {}
+        if hasattr(agent.critic, "atoms"):
+            probs = torch.softmax(agent.critic(s, act), -1)
+            out["q_edge_mass"] = float((probs[:, 0] + probs[:, -1]).mean())
+    err = pred - true
+    return {"q_mae": float(np.abs(err).mean()), "q_bias": float(err.mean()), "q_err_var": float(err.var()),
+            "q_true_mean": float(true.mean()), "q_pred_mean": float(pred.mean()), "q_states": int(err.size), **out}
+
+
+def volatility(series) -> float:
+    """Loss volatility: standard deviation of the first differences of a per-episode series."""
+    x = np.asarray(series, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    return float(np.diff(x).std()) if x.size >= 3 else float("nan")
+
+
+def loss_stability(values, name: str) -> dict[str, float]:
+    """``{name}_volatility`` (std of first differences) and ``{name}_max_abs`` of a series."""
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    return {f"{name}_volatility": volatility(x), f"{name}_max_abs": float(np.abs(x).max()) if x.size else float("nan")}

@@ -20,10 +20,11 @@ from qbins.agents import build_agent
 from qbins.buffer import ReplayBuffer
 from qbins.config import Config
 from qbins.envs import dims, make_env
-from qbins.evaluation import run_episodes
+from qbins.evaluation import loss_stability, q_accuracy, run_episodes
 
 EVAL_SEED_OFFSET = 10_000
 TEST_SEED_OFFSET = 1_000_000
+Q_SEED_OFFSET = 2_000_000
 
 
 def seed_everything(seed: int) -> None:
@@ -169,8 +170,16 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
                     split="test", step=cfg.steps, episode=i + 1, wall_time_s=train_time, metric="return", value=float(r)
                 )
             )
+    quality: dict[str, Any] = {}
+    if cfg.q_episodes > 0:
+        quality = q_accuracy(agent, eval_env, cfg.q_episodes, cfg.seed + Q_SEED_OFFSET, cfg.gamma)
     env.close()
     eval_env.close()
+    per_episode = pd.DataFrame([r for r in rows if r["split"] == "train"])
+    for name in ("critic_loss", "actor_loss"):
+        series = per_episode[per_episode.metric == name].value if len(per_episode) else []
+        quality.update(loss_stability(series, name))
+    ep_times = per_episode[per_episode.metric == "episode_time_s"].value if len(per_episode) else pd.Series([])
 
     summary = {
         "agent": cfg.agent,
@@ -186,6 +195,9 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         "eval_return_mean": float(test.mean()) if test.size else None,
         "eval_return_std": float(test.std()) if test.size else None,
         "eval_episodes": int(test.size),
+        "train_time_per_episode_s": float(ep_times.mean()) if len(ep_times) else float("nan"),
+        "update_steps": agent.n_updates,
+        **quality,
         "torch_version": torch.__version__,
     }
     if out is not None:

@@ -1,0 +1,119 @@
+"""The grid of a study: presets (smoke, quick, paper), named studies (main, ablation, batch_size)."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from qbins.agents import AGENTS, get_agent_spec
+from qbins.config import Config, resolve
+from qbins.envs import PAPER_TASKS, canonical_env_id, check_env_id
+from qbins.errors import QbinsError
+
+ALL_AGENTS = ("ce", "kl", "sac", "td3", "ctd4")
+
+# steps=None keeps each task preset's own budget.
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(
+        envs=("Pendulum-v1",), agents=ALL_AGENTS, seeds=(1, 2),
+        sets=dict(steps=2_000, warmup_steps=500, eval_every=1_000, eval_episodes=3, test_episodes=5, q_episodes=2),
+    ),
+    "quick": dict(
+        envs=("Pendulum-v1",), agents=ALL_AGENTS, seeds=(1, 2, 3),
+        sets=dict(steps=10_000, eval_every=1_000, eval_episodes=5, test_episodes=20, q_episodes=5),
+    ),
+    "paper": dict(envs=PAPER_TASKS, agents=ALL_AGENTS, seeds=tuple(range(1, 31)), sets=dict(test_episodes=100)),
+}
+
+
+def _main(agents):
+    return [(a, a, {}) for a in agents]
+
+
+def _ablation(agents):
+    # classification alone / lower bound alone / both (spec: "Q-value lower bound")
+    return [("ce_lb-none", "ce", dict(lower_bound="none")),
+            ("sac_lb-episodic", "sac", dict(lower_bound="episodic")),
+            ("ce_lb-episodic", "ce", dict(lower_bound="episodic"))]
+
+
+def _batch_size(agents):
+    return [(f"{a}_bs{b}", a, dict(batch_size=b)) for a in agents for b in (64, 128, 256)]
+
+
+STUDIES = {"main": _main, "ablation": _ablation, "batch_size": _batch_size}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a study: written to ``OUT/<env>/<label>/seed_<seed>/``."""
+
+    env: str
+    label: str
+    agent: str
+    seed: int
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    def config(self) -> Config:
+        return resolve(self.agent, self.env, {**dict(self.overrides), "seed": self.seed})
+
+    def path(self, out: str | Path) -> Path:
+        return Path(out) / self.env / self.label / f"seed_{self.seed}"
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}/{self.label}/seed_{self.seed}"
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'1-30' or '1,2,5-7' -> sorted unique positive ints."""
+    seeds: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m:
+            raise QbinsError(f"--seeds {text!r} is invalid: expected e.g. 1-30 or 1,2,5-7")
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        if lo < 1 or hi < lo:
+            raise QbinsError(f"--seeds {text!r} is invalid: ranges must be ascending positive integers")
+        seeds.update(range(lo, hi + 1))
+    return tuple(sorted(seeds))
+
+
+def expand(study: str = "main", preset: str | None = None, envs=None, agents=None, seeds=None,
+           steps: int | None = None, sets: dict[str, Any] | None = None) -> list[RunSpec]:
+    """All runs of ``study`` at ``preset`` scale; explicit arguments replace the preset's."""
+    if study not in STUDIES:
+        raise QbinsError(f"unknown study {study!r}: allowed {', '.join(STUDIES)}")
+    if preset is not None and preset not in PRESETS:
+        raise QbinsError(f"unknown preset {preset!r}: allowed {', '.join(PRESETS)}")
+    base = PRESETS.get(preset, {}) if preset else {}
+    envs = tuple(envs) if envs else base.get("envs")
+    if not envs:
+        raise QbinsError("no tasks: give --preset (smoke, quick, paper) or --envs")
+    agents = tuple(agents) if agents else base.get("agents", ALL_AGENTS)
+    seeds = tuple(seeds) if seeds else base.get("seeds", (1,))
+    overrides = {**base.get("sets", {}), **(sets or {})}
+    if steps is not None:
+        if steps <= 0:
+            raise QbinsError(f"--steps {steps} is invalid: must be a positive integer")
+        overrides["steps"] = steps
+    for a in agents:
+        get_agent_spec(a)
+    if any(s < 1 for s in seeds):
+        raise QbinsError(f"seeds {seeds} are invalid: must be positive integers")
+    specs = []
+    for env in dict.fromkeys(canonical_env_id(e) for e in envs):
+        check_env_id(env)
+        for label, agent, extra in STUDIES[study](agents):
+            ov = tuple(sorted({**overrides, **extra}.items()))
+            for seed in seeds:
+                specs.append(RunSpec(env, label, agent, seed, ov))
+    for spec in {(s.env, s.label): s for s in specs}.values():
+        spec.config()  # validate every combination once, before anything runs
+    return specs
+
+
+__all__ = ["AGENTS", "PRESETS", "STUDIES", "RunSpec", "expand", "parse_seeds"]
