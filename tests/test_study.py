@@ -1,0 +1,193 @@
+"""Study grid, layout, index, resume, failures and SIGKILL recovery."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from qbins.errors import QbinsError
+from qbins.evaluation import loss_stability, q_accuracy, volatility
+from qbins.study import expand, is_done, parse_seeds, run_study
+
+TINY = dict(steps=250, warmup_steps=100, batch_size=16, hidden=(16, 16), test_episodes=1, q_episodes=1,
+            eval_every=0, buffer_size=500)
+
+
+def test_parse_seeds():
+    assert parse_seeds("1-3") == (1, 2, 3)
+    assert parse_seeds("1,2,5-7") == (1, 2, 5, 6, 7)
+    assert len(parse_seeds("1-30")) == 30
+    for bad in ["0-3", "3-1", "a", "1-"]:
+        with pytest.raises(QbinsError, match="--seeds"):
+            parse_seeds(bad)
+
+
+def test_presets_expand():
+    assert len(expand(preset="smoke")) == 5 * 2
+    paper = expand(preset="paper")
+    assert len(paper) == 4 * 5 * 30
+    assert {s.env for s in paper} == {"Pendulum-v1", "MountainCarContinuous-v0", "LunarLanderContinuous-v3",
+                                      "BipedalWalker-v3"}
+    assert paper[0].config().test_episodes == 100
+    lunar = next(s for s in paper if s.env == "LunarLanderContinuous-v3")
+    assert lunar.config().steps == 500_000  # the task's own budget
+    assert expand(preset="smoke")[0].config().steps == 2_000
+
+
+def test_explicit_flags_replace_preset():
+    specs = expand(preset="quick", envs=["LunarLanderContinuous-v2"], agents=["ce"], seeds=(4, 5), steps=123,
+                   sets={"num_atoms": 11})
+    assert [(s.env, s.agent, s.seed) for s in specs] == [("LunarLanderContinuous-v3", "ce", 4),
+                                                         ("LunarLanderContinuous-v3", "ce", 5)]
+    cfg = specs[0].config()
+    assert cfg.steps == 123 and cfg.num_atoms == 11 and cfg.seed == 4
+
+
+def test_named_studies():
+    abl = expand(study="ablation", envs=["Pendulum-v1"], seeds=(1,))
+    assert [(s.label, s.agent, s.config().lower_bound) for s in abl] == [
+        ("ce_lb-none", "ce", "none"), ("sac_lb-episodic", "sac", "episodic"), ("ce_lb-episodic", "ce", "episodic")]
+    bs = expand(study="batch_size", envs=["Pendulum-v1"], agents=["ce", "sac"], seeds=(1,))
+    assert sorted(s.config().batch_size for s in bs) == [64, 64, 128, 128, 256, 256]
+
+
+@pytest.mark.parametrize("kw,needle", [
+    (dict(), "give --preset"),
+    (dict(preset="huge"), "unknown preset 'huge'"),
+    (dict(study="nope", preset="smoke"), "unknown study 'nope'"),
+    (dict(preset="smoke", agents=["dqn"]), "unknown agent 'dqn'"),
+    (dict(envs=["Nope-v0"]), "unknown env id 'Nope-v0'"),
+    (dict(preset="smoke", steps=0), "--steps 0"),
+    (dict(preset="smoke", sets={"v_min": 5.0, "v_max": 1.0}), "v_min"),
+])
+def test_expand_errors(kw, needle):
+    with pytest.raises(QbinsError, match=needle):
+        expand(**kw)
+
+
+def grid():
+    return expand(envs=["Pendulum-v1"], agents=["ce", "td3"], seeds=(1, 2), sets=TINY)
+
+
+def test_layout_index_and_resume(tmp_path):
+    specs = grid()
+    result = run_study(specs, tmp_path, workers=2, progress=False)
+    assert result.failed == []
+    for s in specs:
+        assert (tmp_path / "Pendulum-v1" / s.label / f"seed_{s.seed}" / "summary.json").is_file()
+    index = pd.read_csv(tmp_path / "results.csv")
+    assert len(index) == 4 and set(index.status) == {"ok"}
+    for col in ["env", "agent", "seed", "eval_return_mean", "q_mae", "critic_loss_volatility", "params_critic"]:
+        assert col in index.columns
+    mtimes = {s.name: (s.path(tmp_path) / "summary.json").stat().st_mtime_ns for s in specs}
+    run_study(specs, tmp_path, workers=2, progress=False)  # second invocation does nothing
+    assert mtimes == {s.name: (s.path(tmp_path) / "summary.json").stat().st_mtime_ns for s in specs}
+    victim = specs[1]
+    (victim.path(tmp_path) / "summary.json").unlink()
+    run_study(specs, tmp_path, workers=2, progress=False)  # reruns only that run
+    after = {s.name: (s.path(tmp_path) / "summary.json").stat().st_mtime_ns for s in specs}
+    assert [n for n in after if after[n] != mtimes[n]] == [victim.name]
+    assert len(pd.read_csv(tmp_path / "results.csv")) == 4
+
+
+def test_failing_run_is_recorded_and_others_finish(tmp_path):
+    good = grid()[:2]
+    bad = type(good[0])("Pendulum-v1", "broken", "ce", 1, tuple(sorted({**TINY, "device": "nodevice"}.items())))
+    result = run_study([*good, bad], tmp_path, workers=2, progress=False)
+    assert result.failed == ["Pendulum-v1/broken/seed_1"]
+    assert all(is_done(s.path(tmp_path)) for s in good)
+    err = json.loads((bad.path(tmp_path) / "error.json").read_text())
+    assert "nodevice" in err["error"]
+    index = pd.read_csv(tmp_path / "results.csv")
+    assert list(index.status) == ["ok", "ok", "failed"]
+
+
+def test_cli_failed_run_exit_code(tmp_path):
+    cmd = [sys.executable, "-m", "qbins.cli", "study", "--envs", "Pendulum-v1", "--agents", "ce", "--seeds", "1",
+           "--out", str(tmp_path), "--workers", "1", "--set", "device=nodevice",
+           *[a for k, v in TINY.items() for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")]]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    assert p.returncode == 1 and "Pendulum-v1/ce/seed_1" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_sigkill_mid_study_then_resume(tmp_path):
+    sets = [a for k, v in {**TINY, "steps": 600}.items()
+            for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")]
+    cmd = [sys.executable, "-m", "qbins.cli", "study", "--envs", "Pendulum-v1", "--agents", "ce", "sac",
+           "--seeds", "1-3", "--out", str(tmp_path), "--workers", "2", *sets]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(tmp_path.glob("*/*/*/summary.json")):
+        time.sleep(0.2)
+    assert list(tmp_path.glob("*/*/*/summary.json")), "no run finished before the kill"
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    index = pd.read_csv(tmp_path / "results.csv")
+    assert len(index) == 6 and set(index.status) == {"ok"}
+    for f in tmp_path.rglob("*.json"):
+        json.loads(f.read_text())  # nothing corrupt
+    for f in tmp_path.glob("*/*/*/metrics.csv"):
+        assert len(pd.read_csv(f)) > 0
+
+
+class ConstantReward(gym.Env):
+    """Reward 1 every step, truncated after 20 steps: G_t = (1 - gamma^(20 - t)) / (1 - gamma)."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full(1, self.t / 20, np.float32), 1.0, False, self.t >= 20, {}
+
+
+class ConstantCritic(torch.nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+
+    def q_value(self, obs, act):
+        return torch.full((obs.shape[0],), self.c)
+
+
+class StubAgent:
+    device = torch.device("cpu")
+
+    def __init__(self, c):
+        self.critic, self.actor = ConstantCritic(c), lambda s: torch.zeros(s.shape[0], 1)
+
+    def act(self, obs, deterministic=True):
+        return np.zeros(1, np.float32)
+
+
+def test_q_accuracy_on_constant_reward_task():
+    gamma = 0.9
+    true = np.array([(1 - gamma ** (20 - t)) / (1 - gamma) for t in range(10)])  # first half of 20 steps
+    m = q_accuracy(StubAgent(5.0), ConstantReward(), episodes=3, seed=0, gamma=gamma)
+    assert m["q_states"] == 30
+    assert np.isclose(m["q_bias"], 5.0 - true.mean())
+    assert np.isclose(m["q_mae"], np.abs(5.0 - true).mean())
+    assert np.isclose(m["q_err_var"], true.var())
+    assert np.isclose(m["q_true_mean"], true.mean())
+
+
+def test_volatility_on_hand_made_series():
+    assert np.isclose(volatility([1.0, 2.0, 3.0, 4.0]), 0.0)  # constant steps
+    assert np.isclose(volatility([0.0, 2.0, 0.0, 2.0, 0.0]), 2.0)  # diffs +-2: std 2
+    assert np.isclose(volatility([0.0, 1.0, 3.0]), 0.5)  # diffs 1, 2
+    s = loss_stability([1.0, -7.0, 2.0, float("nan")], "critic_loss")
+    assert s["critic_loss_max_abs"] == 7.0 and np.isclose(s["critic_loss_volatility"], 8.5)
