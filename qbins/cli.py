@@ -99,6 +99,28 @@ def _study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(args: argparse.Namespace) -> int:
+    from qbins.analysis.report import make_report
+
+    if not Path(args.study_dir).is_dir():
+        raise QbinsError(f"study directory {args.study_dir!r} does not exist")
+    out = args.out or str(Path(args.study_dir) / "report")
+    md = make_report(args.study_dir, out)
+    print(f"report: {md} and {Path(out) / 'report.html'}")
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    study_out = args.out or f"runs/reproduce-{args.preset}"
+    args_study = argparse.Namespace(study="main", preset=args.preset, envs=None, agents=None, seeds=None, steps=None,
+                                    set=args.set, out=study_out, executor=args.executor, workers=args.workers,
+                                    address=None, dry_run=False)
+    rc = _study(args_study)
+    report_out = args.report_out or str(Path(study_out) / "report")
+    _report(argparse.Namespace(study_dir=study_out, out=report_out))
+    return rc
+
+
 def build_parser() -> argparse.ArgumentParser:
     from qbins import __version__
     from qbins.agents import AGENTS
@@ -147,6 +169,20 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     st.add_argument("--dry-run", action="store_true", help="list the runs, do not train")
     st.set_defaults(func=_study)
+
+    rp = sub.add_parser("report", help="figures, tables, statistics and claim verdicts from a study directory")
+    rp.add_argument("study_dir")
+    rp.add_argument("--out", default=None, help="report directory (default STUDY_DIR/report)")
+    rp.set_defaults(func=_report)
+
+    rr = sub.add_parser("reproduce", help="run a study preset, then its report")
+    rr.add_argument("--preset", choices=list(PRESETS), default="quick")
+    rr.add_argument("--out", default=None, help="study directory (default runs/reproduce-PRESET)")
+    rr.add_argument("--report-out", default=None, help="report directory (default STUDY/report)")
+    rr.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field in every run")
+    rr.add_argument("--executor", choices=["local", "ray"], default="local")
+    rr.add_argument("--workers", type=int, default=None)
+    rr.set_defaults(func=_reproduce)
     return p
 
 

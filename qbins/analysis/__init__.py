@@ -1,0 +1,1 @@
+"""Analysis of a study directory: statistics, figures, the report. Reads only files."""

@@ -1,0 +1,138 @@
+"""The paper's figures, one set per task, from a loaded study. One colour per agent everywhere."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from scipy import stats  # noqa: E402
+
+BASE_COLOURS = {"ce": "#1f77b4", "kl": "#17becf", "sac": "#d62728", "td3": "#ff7f0e", "ctd4": "#2ca02c"}
+LOG_TASKS = ("LunarLanderContinuous-v3", "BipedalWalker-v3")  # the paper plots their losses on a log scale
+FORMATS = ("png", "svg")
+
+
+def colours(labels) -> dict[str, str]:
+    """Base agents keep their colour; other labels (ablation, batch sizes) get the rest of tab10."""
+    spare = [c for c in plt.get_cmap("tab10").colors if matplotlib.colors.to_hex(c) not in BASE_COLOURS.values()]
+    out, i = {}, 0
+    for lab in labels:
+        if lab in BASE_COLOURS:
+            out[lab] = BASE_COLOURS[lab]
+        else:
+            out[lab] = matplotlib.colors.to_hex(spare[i % len(spare)])
+            i += 1
+    return out
+
+
+def _style() -> None:
+    plt.rcParams.update({"figure.dpi": 110, "font.size": 10, "axes.grid": True, "grid.alpha": 0.3,
+                         "axes.spines.top": False, "axes.spines.right": False, "legend.frameon": False})
+
+
+def _save(fig, out: Path, name: str) -> list[Path]:
+    paths = []
+    for fmt in FORMATS:
+        p = out / f"{name}.{fmt}"
+        fig.savefig(p, bbox_inches="tight")
+        paths.append(p)
+    plt.close(fig)
+    return paths
+
+
+def _legend(ax) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+
+
+def _mean_ci(df: pd.DataFrame, x: str) -> pd.DataFrame:
+    """Mean and 95% t-interval over seeds of ``value`` at each ``x``."""
+    g = df.groupby(x)["value"]
+    m, s, n = g.mean(), g.std(ddof=1), g.count()
+    half = stats.t.ppf(0.975, np.maximum(n - 1, 1)) * s / np.sqrt(n)
+    return pd.DataFrame({"mean": m, "lo": m - half.fillna(0), "hi": m + half.fillna(0)})
+
+
+def task_figures(env: str, metrics: pd.DataFrame, runs: pd.DataFrame, out: Path, palette: dict[str, str]) -> dict[str, list[Path]]:
+    """Losses, learning curves, final returns, training time, and the summary bars for ``env``."""
+    _style()
+    out.mkdir(parents=True, exist_ok=True)
+    m = metrics[metrics.env == env]
+    r = runs[runs.env == env]
+    labels = list(dict.fromkeys(r.label))
+    slug = env.replace("/", "_")
+    figs: dict[str, list[Path]] = {}
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    for ax, name in zip(axes, ("critic_loss", "actor_loss")):
+        for lab in labels:
+            d = m[(m.split == "train") & (m.metric == name) & (m.label == lab)]
+            if d.empty:
+                continue
+            c = _mean_ci(d, "episode")
+            ax.plot(c.index, c["mean"], color=palette[lab], label=lab, lw=1.2)
+        ax.set_xlabel("training episode")
+        ax.set_title(f"{name.replace('_', ' ')} (mean over seeds)")
+        if env in LOG_TASKS:
+            ax.set_yscale("symlog")
+    _legend(axes[0])
+    fig.suptitle(env)
+    figs["losses"] = _save(fig, out, f"{slug}_losses")
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for lab in labels:
+        d = m[(m.split == "eval") & (m.metric == "return_mean") & (m.label == lab)]
+        if d.empty:
+            continue
+        c = _mean_ci(d, "step")
+        ax.plot(c.index, c["mean"], color=palette[lab], label=lab)
+        ax.fill_between(c.index, c["lo"], c["hi"], color=palette[lab], alpha=0.2)
+    ax.set(xlabel="environment steps", ylabel="evaluation return", title=f"{env}: learning curves (mean, 95% CI)")
+    _legend(ax)
+    figs["learning_curve"] = _save(fig, out, f"{slug}_learning_curve")
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    data = [r[r.label == lab].eval_return_mean.dropna().values for lab in labels]
+    bp = ax.boxplot(data, patch_artist=True, showmeans=True)
+    ax.set_xticks(range(1, len(labels) + 1), labels)
+    for patch, lab in zip(bp["boxes"], labels):
+        patch.set_facecolor(palette[lab])
+        patch.set_alpha(0.6)
+    for i, vals in enumerate(data):
+        ax.scatter(np.full(len(vals), i + 1) + np.linspace(-0.08, 0.08, len(vals)), vals, s=10, color="k", zorder=3)
+    ax.set(ylabel="final test return (per seed)", title=f"{env}: final deterministic return")
+    figs["final_return"] = _save(fig, out, f"{slug}_final_return")
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    for lab in labels:
+        for ax, name in zip(axes, ("episode_time_s", "train_time_s")):
+            d = m[(m.split == "train") & (m.metric == name) & (m.label == lab)]
+            if not d.empty:
+                c = _mean_ci(d, "episode")
+                ax.plot(c.index, c["mean"], color=palette[lab], label=lab)
+    axes[0].set(xlabel="training episode", ylabel="seconds", title="wall time per training episode")
+    axes[1].set(xlabel="training episode", ylabel="seconds", title="cumulative training time")
+    _legend(axes[0])
+    fig.suptitle(env)
+    figs["train_time"] = _save(fig, out, f"{slug}_train_time")
+
+    panels = [("params_total", "parameters (actor + critics)"), ("q_mae", "Q-value MAE"), ("q_bias", "Q-value bias"),
+              ("q_err_var", "variance of Q error"), ("critic_loss_volatility", "critic-loss volatility"),
+              ("actor_loss_volatility", "actor-loss volatility")]
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+    for ax, (col, title) in zip(axes.flat, panels):
+        g = r.groupby("label")[col] if col in r else None
+        means = [g.mean().get(lab, np.nan) if g is not None else np.nan for lab in labels]
+        errs = [g.std().get(lab, 0) if g is not None else 0 for lab in labels]
+        ax.bar(labels, means, yerr=np.nan_to_num(errs), color=[palette[lab] for lab in labels], alpha=0.8, capsize=3)
+        ax.set_title(title)
+        ax.tick_params(axis="x", rotation=30)
+    fig.suptitle(f"{env}: model size, Q-value accuracy and loss stability (mean, sd over seeds)")
+    fig.tight_layout()
+    figs["summary"] = _save(fig, out, f"{slug}_summary")
+    return figs
