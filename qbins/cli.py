@@ -81,8 +81,13 @@ def _study(args: argparse.Namespace) -> int:
     from qbins.study import expand, parse_seeds, run_study
 
     specs = expand(
-        study=args.study, preset=args.preset, envs=args.envs, agents=args.agents,
-        seeds=parse_seeds(args.seeds) if args.seeds else None, steps=args.steps, sets=parse_sets(args.set),
+        study=args.study,
+        preset=args.preset,
+        envs=args.envs,
+        agents=args.agents,
+        seeds=parse_seeds(args.seeds) if args.seeds else None,
+        steps=args.steps,
+        sets=parse_sets(args.set),
     )
     out = args.out or f"runs/study-{args.preset or 'custom'}" + ("" if args.study == "main" else f"-{args.study}")
     if args.dry_run:
@@ -92,9 +97,14 @@ def _study(args: argparse.Namespace) -> int:
         return 0
     t0 = time.perf_counter()
     result = run_study(specs, out, executor=args.executor, workers=args.workers, address=args.address)
-    print(f"study: {len(specs)} runs in {out} ({time.perf_counter() - t0:.0f}s this invocation); index: {out}/results.csv")
+    print(
+        f"study: {len(specs)} runs in {out} ({time.perf_counter() - t0:.0f}s this invocation); index: {out}/results.csv"
+    )
     if result.failed:
-        print(f"qbins: {len(result.failed)} runs failed (rerun to retry them): {', '.join(result.failed)}", file=sys.stderr)
+        print(
+            f"qbins: {len(result.failed)} runs failed (rerun to retry them): {', '.join(result.failed)}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -112,9 +122,20 @@ def _report(args: argparse.Namespace) -> int:
 
 def _reproduce(args: argparse.Namespace) -> int:
     study_out = args.out or f"runs/reproduce-{args.preset}"
-    args_study = argparse.Namespace(study="main", preset=args.preset, envs=None, agents=None, seeds=None, steps=None,
-                                    set=args.set, out=study_out, executor=args.executor, workers=args.workers,
-                                    address=None, dry_run=False)
+    args_study = argparse.Namespace(
+        study="main",
+        preset=args.preset,
+        envs=None,
+        agents=None,
+        seeds=None,
+        steps=None,
+        set=args.set,
+        out=study_out,
+        executor=args.executor,
+        workers=args.workers,
+        address=None,
+        dry_run=False,
+    )
     rc = _study(args_study)
     report_out = args.report_out or str(Path(study_out) / "report")
     _report(argparse.Namespace(study_dir=study_out, out=report_out))
@@ -156,8 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     st = sub.add_parser("study", help="run a grid of (task, agent, seed) runs, resumable")
     st.add_argument("--preset", choices=list(PRESETS), default=None, help="scale of the grid")
-    st.add_argument("--study", choices=list(STUDIES), default="main",
-                    help="main (agents as given), ablation (ce / sac+lower bound / ce+lower bound), batch_size")
+    st.add_argument(
+        "--study",
+        choices=list(STUDIES),
+        default="main",
+        help="main (agents as given), ablation (ce / sac+lower bound / ce+lower bound), batch_size",
+    )
     st.add_argument("--envs", nargs="+", default=None, help="task ids (replace the preset's)")
     st.add_argument("--agents", nargs="+", default=None, help="agents (replace the preset's)")
     st.add_argument("--seeds", default=None, help="e.g. 1-30 or 1,2,5-7")

@@ -71,8 +71,15 @@ def q_accuracy(agent, env, episodes: int, seed: int, gamma: float) -> dict[str, 
             probs = torch.softmax(agent.critic(s, act), -1)
             out["q_edge_mass"] = float((probs[:, 0] + probs[:, -1]).mean())
     err = pred - true
-    return {"q_mae": float(np.abs(err).mean()), "q_bias": float(err.mean()), "q_err_var": float(err.var()),
-            "q_true_mean": float(true.mean()), "q_pred_mean": float(pred.mean()), "q_states": int(err.size), **out}
+    return {
+        "q_mae": float(np.abs(err).mean()),
+        "q_bias": float(err.mean()),
+        "q_err_var": float(err.var()),
+        "q_true_mean": float(true.mean()),
+        "q_pred_mean": float(pred.mean()),
+        "q_states": int(err.size),
+        **out,
+    }
 
 
 def volatility(series) -> float:

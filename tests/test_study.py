@@ -17,8 +17,16 @@ from qbins.errors import QbinsError
 from qbins.evaluation import loss_stability, q_accuracy, volatility
 from qbins.study import expand, is_done, parse_seeds, run_study
 
-TINY = dict(steps=250, warmup_steps=100, batch_size=16, hidden=(16, 16), test_episodes=1, q_episodes=1,
-            eval_every=0, buffer_size=500)
+TINY = dict(
+    steps=250,
+    warmup_steps=100,
+    batch_size=16,
+    hidden=(16, 16),
+    test_episodes=1,
+    q_episodes=1,
+    eval_every=0,
+    buffer_size=500,
+)
 
 
 def test_parse_seeds():
@@ -34,8 +42,12 @@ def test_presets_expand():
     assert len(expand(preset="smoke")) == 5 * 2
     paper = expand(preset="paper")
     assert len(paper) == 4 * 5 * 30
-    assert {s.env for s in paper} == {"Pendulum-v1", "MountainCarContinuous-v0", "LunarLanderContinuous-v3",
-                                      "BipedalWalker-v3"}
+    assert {s.env for s in paper} == {
+        "Pendulum-v1",
+        "MountainCarContinuous-v0",
+        "LunarLanderContinuous-v3",
+        "BipedalWalker-v3",
+    }
     assert paper[0].config().test_episodes == 100
     lunar = next(s for s in paper if s.env == "LunarLanderContinuous-v3")
     assert lunar.config().steps == 500_000  # the task's own budget
@@ -43,10 +55,18 @@ def test_presets_expand():
 
 
 def test_explicit_flags_replace_preset():
-    specs = expand(preset="quick", envs=["LunarLanderContinuous-v2"], agents=["ce"], seeds=(4, 5), steps=123,
-                   sets={"num_atoms": 11})
-    assert [(s.env, s.agent, s.seed) for s in specs] == [("LunarLanderContinuous-v3", "ce", 4),
-                                                         ("LunarLanderContinuous-v3", "ce", 5)]
+    specs = expand(
+        preset="quick",
+        envs=["LunarLanderContinuous-v2"],
+        agents=["ce"],
+        seeds=(4, 5),
+        steps=123,
+        sets={"num_atoms": 11},
+    )
+    assert [(s.env, s.agent, s.seed) for s in specs] == [
+        ("LunarLanderContinuous-v3", "ce", 4),
+        ("LunarLanderContinuous-v3", "ce", 5),
+    ]
     cfg = specs[0].config()
     assert cfg.steps == 123 and cfg.num_atoms == 11 and cfg.seed == 4
 
@@ -54,20 +74,26 @@ def test_explicit_flags_replace_preset():
 def test_named_studies():
     abl = expand(study="ablation", envs=["Pendulum-v1"], seeds=(1,))
     assert [(s.label, s.agent, s.config().lower_bound) for s in abl] == [
-        ("ce_lb-none", "ce", "none"), ("sac_lb-episodic", "sac", "episodic"), ("ce_lb-episodic", "ce", "episodic")]
+        ("ce_lb-none", "ce", "none"),
+        ("sac_lb-episodic", "sac", "episodic"),
+        ("ce_lb-episodic", "ce", "episodic"),
+    ]
     bs = expand(study="batch_size", envs=["Pendulum-v1"], agents=["ce", "sac"], seeds=(1,))
     assert sorted(s.config().batch_size for s in bs) == [64, 64, 128, 128, 256, 256]
 
 
-@pytest.mark.parametrize("kw,needle", [
-    (dict(), "give --preset"),
-    (dict(preset="huge"), "unknown preset 'huge'"),
-    (dict(study="nope", preset="smoke"), "unknown study 'nope'"),
-    (dict(preset="smoke", agents=["dqn"]), "unknown agent 'dqn'"),
-    (dict(envs=["Nope-v0"]), "unknown env id 'Nope-v0'"),
-    (dict(preset="smoke", steps=0), "--steps 0"),
-    (dict(preset="smoke", sets={"v_min": 5.0, "v_max": 1.0}), "v_min"),
-])
+@pytest.mark.parametrize(
+    "kw,needle",
+    [
+        (dict(), "give --preset"),
+        (dict(preset="huge"), "unknown preset 'huge'"),
+        (dict(study="nope", preset="smoke"), "unknown study 'nope'"),
+        (dict(preset="smoke", agents=["dqn"]), "unknown agent 'dqn'"),
+        (dict(envs=["Nope-v0"]), "unknown env id 'Nope-v0'"),
+        (dict(preset="smoke", steps=0), "--steps 0"),
+        (dict(preset="smoke", sets={"v_min": 5.0, "v_max": 1.0}), "v_min"),
+    ],
+)
 def test_expand_errors(kw, needle):
     with pytest.raises(QbinsError, match=needle):
         expand(**kw)
@@ -111,18 +137,53 @@ def test_failing_run_is_recorded_and_others_finish(tmp_path):
 
 
 def test_cli_failed_run_exit_code(tmp_path):
-    cmd = [sys.executable, "-m", "qbins.cli", "study", "--envs", "Pendulum-v1", "--agents", "ce", "--seeds", "1",
-           "--out", str(tmp_path), "--workers", "1", "--set", "device=nodevice",
-           *[a for k, v in TINY.items() for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")]]
+    cmd = [
+        sys.executable,
+        "-m",
+        "qbins.cli",
+        "study",
+        "--envs",
+        "Pendulum-v1",
+        "--agents",
+        "ce",
+        "--seeds",
+        "1",
+        "--out",
+        str(tmp_path),
+        "--workers",
+        "1",
+        "--set",
+        "device=nodevice",
+        *[a for k, v in TINY.items() for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")],
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True)
     assert p.returncode == 1 and "Pendulum-v1/ce/seed_1" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_sigkill_mid_study_then_resume(tmp_path):
-    sets = [a for k, v in {**TINY, "steps": 600}.items()
-            for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")]
-    cmd = [sys.executable, "-m", "qbins.cli", "study", "--envs", "Pendulum-v1", "--agents", "ce", "sac",
-           "--seeds", "1-3", "--out", str(tmp_path), "--workers", "2", *sets]
+    sets = [
+        a
+        for k, v in {**TINY, "steps": 600}.items()
+        for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")
+    ]
+    cmd = [
+        sys.executable,
+        "-m",
+        "qbins.cli",
+        "study",
+        "--envs",
+        "Pendulum-v1",
+        "--agents",
+        "ce",
+        "sac",
+        "--seeds",
+        "1-3",
+        "--out",
+        str(tmp_path),
+        "--workers",
+        "2",
+        *sets,
+    ]
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and not list(tmp_path.glob("*/*/*/summary.json")):

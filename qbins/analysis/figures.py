@@ -31,8 +31,17 @@ def colours(labels) -> dict[str, str]:
 
 
 def _style() -> None:
-    plt.rcParams.update({"figure.dpi": 110, "font.size": 10, "axes.grid": True, "grid.alpha": 0.3,
-                         "axes.spines.top": False, "axes.spines.right": False, "legend.frameon": False})
+    plt.rcParams.update(
+        {
+            "figure.dpi": 110,
+            "font.size": 10,
+            "axes.grid": True,
+            "grid.alpha": 0.3,
+            "axes.spines.top": False,
+            "axes.spines.right": False,
+            "legend.frameon": False,
+        }
+    )
 
 
 def _save(fig, out: Path, name: str) -> list[Path]:
@@ -58,7 +67,9 @@ def _mean_ci(df: pd.DataFrame, x: str) -> pd.DataFrame:
     return pd.DataFrame({"mean": m, "lo": m - half.fillna(0), "hi": m + half.fillna(0)})
 
 
-def task_figures(env: str, metrics: pd.DataFrame, runs: pd.DataFrame, out: Path, palette: dict[str, str]) -> dict[str, list[Path]]:
+def task_figures(
+    env: str, metrics: pd.DataFrame, runs: pd.DataFrame, out: Path, palette: dict[str, str]
+) -> dict[str, list[Path]]:
     """Losses, learning curves, final returns, training time, and the summary bars for ``env``."""
     _style()
     out.mkdir(parents=True, exist_ok=True)
@@ -121,9 +132,14 @@ def task_figures(env: str, metrics: pd.DataFrame, runs: pd.DataFrame, out: Path,
     fig.suptitle(env)
     figs["train_time"] = _save(fig, out, f"{slug}_train_time")
 
-    panels = [("params_total", "parameters (actor + critics)"), ("q_mae", "Q-value MAE"), ("q_bias", "Q-value bias"),
-              ("q_err_var", "variance of Q error"), ("critic_loss_volatility", "critic-loss volatility"),
-              ("actor_loss_volatility", "actor-loss volatility")]
+    panels = [
+        ("params_total", "parameters (actor + critics)"),
+        ("q_mae", "Q-value MAE"),
+        ("q_bias", "Q-value bias"),
+        ("q_err_var", "variance of Q error"),
+        ("critic_loss_volatility", "critic-loss volatility"),
+        ("actor_loss_volatility", "actor-loss volatility"),
+    ]
     fig, axes = plt.subplots(2, 3, figsize=(12, 6))
     for ax, (col, title) in zip(axes.flat, panels):
         g = r.groupby("label")[col] if col in r else None

@@ -25,9 +25,26 @@ from qbins.analysis.load import Study, load_study
 
 CLASSIFIERS = ("ce", "kl")
 BASELINES = ("sac", "ctd4", "td3")
-HYPER = ["actor_lr", "critic_lr", "gamma", "batch_size", "v_min", "v_max", "num_atoms", "tau", "buffer_size",
-         "steps", "warmup_steps", "hidden", "exploration", "exploration_noise", "policy_delay", "n_critics",
-         "lower_bound", "test_episodes"]
+HYPER = [
+    "actor_lr",
+    "critic_lr",
+    "gamma",
+    "batch_size",
+    "v_min",
+    "v_max",
+    "num_atoms",
+    "tau",
+    "buffer_size",
+    "steps",
+    "warmup_steps",
+    "hidden",
+    "exploration",
+    "exploration_noise",
+    "policy_delay",
+    "n_critics",
+    "lower_bound",
+    "test_episodes",
+]
 
 
 # --- document blocks, rendered to Markdown and HTML -------------------------------------------
@@ -65,13 +82,17 @@ def to_markdown(blocks: list[Block], base: Path) -> str:
 
 
 def to_html(blocks: list[Block], title: str) -> str:
-    css = ("body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
-           "table{border-collapse:collapse;margin:1em 0;font-size:0.85em}td,th{border:1px solid #ccc;"
-           "padding:3px 7px;text-align:right}th{background:#f3f3f3}td:first-child{text-align:left}"
-           "img{max-width:100%;border:1px solid #eee}figcaption{color:#555;font-size:0.9em}"
-           ".reproduced{color:#1a7f37;font-weight:600}.not-reproduced{color:#b42318;font-weight:600}")
-    out = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-           f"<style>{css}</style></head><body>"]
+    css = (
+        "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+        "table{border-collapse:collapse;margin:1em 0;font-size:0.85em}td,th{border:1px solid #ccc;"
+        "padding:3px 7px;text-align:right}th{background:#f3f3f3}td:first-child{text-align:left}"
+        "img{max-width:100%;border:1px solid #eee}figcaption{color:#555;font-size:0.9em}"
+        ".reproduced{color:#1a7f37;font-weight:600}.not-reproduced{color:#b42318;font-weight:600}"
+    )
+    out = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{css}</style></head><body>"
+    ]
     for b in blocks:
         if b.kind in ("h1", "h2", "h3"):
             out.append(f"<{b.kind}>{html.escape(b.content)}</{b.kind}>")
@@ -93,8 +114,10 @@ def to_html(blocks: list[Block], title: str) -> str:
             out.append(f"<table>{cap}<tr>{head}</tr>{''.join(rows)}</table>")
         elif b.kind == "figure":
             data = base64.b64encode(Path(b.content).read_bytes()).decode()
-            out.append(f"<figure><img alt='{html.escape(b.caption)}' src='data:image/png;base64,{data}'>"
-                       f"<figcaption>{html.escape(b.caption)}</figcaption></figure>")
+            out.append(
+                f"<figure><img alt='{html.escape(b.caption)}' src='data:image/png;base64,{data}'>"
+                f"<figcaption>{html.escape(b.caption)}</figcaption></figure>"
+            )
     out.append("</body></html>")
     return "\n".join(out)
 
@@ -116,10 +139,16 @@ def final_returns(study: Study) -> pd.DataFrame:
 
 def table3(study: Study) -> pd.DataFrame:
     r = study.runs
-    cols = {"critic_loss_volatility": "critic loss volatility", "critic_loss_max_abs": "max |critic loss|",
-            "actor_loss_volatility": "actor loss volatility", "train_time_per_episode_s": "s per episode",
-            "train_steps_per_s": "steps/s", "params_total": "parameters", "q_mae": "Q MAE",
-            "eval_return_mean": "final return"}
+    cols = {
+        "critic_loss_volatility": "critic loss volatility",
+        "critic_loss_max_abs": "max |critic loss|",
+        "actor_loss_volatility": "actor loss volatility",
+        "train_time_per_episode_s": "s per episode",
+        "train_steps_per_s": "steps/s",
+        "params_total": "parameters",
+        "q_mae": "Q MAE",
+        "eval_return_mean": "final return",
+    }
     cols = {k: v for k, v in cols.items() if k in r}
     t = r.groupby(["env", "label"], sort=False)[list(cols)].mean().reset_index().rename(columns=cols)
     return t
@@ -135,13 +164,28 @@ def tests_table(study: Study) -> pd.DataFrame:
                 if ga.empty or gb.empty:
                     continue
                 common = ga.index.intersection(gb.index)
-                for name, res in [("paired t", stats.paired_test(ga.loc[common].eval_return_mean, gb.loc[common].eval_return_mean)),
-                                  ("Welch t", stats.welch_test(ga.eval_return_mean, gb.eval_return_mean))]:
+                for name, res in [
+                    ("paired t", stats.paired_test(ga.loc[common].eval_return_mean, gb.loc[common].eval_return_mean)),
+                    ("Welch t", stats.welch_test(ga.eval_return_mean, gb.eval_return_mean)),
+                ]:
                     sig = stats.significant(res)
-                    rows.append({"env": env, "A": a, "B": b, "test": name, "seeds": res["n"], "t": res["t"],
-                                 "p": res["p"], "effect size": res["effect"],
-                                 "significant (p<0.05)": {None: f"not called (< {stats.MIN_SEEDS_FOR_SIGNIFICANCE} seeds)",
-                                                          True: "yes", False: "no"}[sig]})
+                    rows.append(
+                        {
+                            "env": env,
+                            "A": a,
+                            "B": b,
+                            "test": name,
+                            "seeds": res["n"],
+                            "t": res["t"],
+                            "p": res["p"],
+                            "effect size": res["effect"],
+                            "significant (p<0.05)": {
+                                None: f"not called (< {stats.MIN_SEEDS_FOR_SIGNIFICANCE} seeds)",
+                                True: "yes",
+                                False: "no",
+                            }[sig],
+                        }
+                    )
     return pd.DataFrame(rows)
 
 
@@ -176,8 +220,16 @@ def claims(study: Study) -> pd.DataFrame:
     nm = "not measurable at this scale"
 
     def add(claim, source, value, verdict, envs=None, note=""):
-        rows.append({"claim": claim, "source": source, "measured": value, "scale": _scale(study, envs),
-                     "verdict": verdict, "note": note})
+        rows.append(
+            {
+                "claim": claim,
+                "source": source,
+                "measured": value,
+                "scale": _scale(study, envs),
+                "verdict": verdict,
+                "note": note,
+            }
+        )
 
     def have(*labels, env=None):
         r = study.runs if env is None else study.runs[study.runs.env == env]
@@ -187,44 +239,70 @@ def claims(study: Study) -> pd.DataFrame:
         for b in ("sac", "ctd4"):
             if have(a, b):
                 red = _reduction(study, "train_time_per_episode_s", a, b)
-                add(f"{a.upper()} needs 40-60% less training time per episode than {b.upper()}", "abstract, Table 3",
-                    f"{red:.1f}% less", "reproduced" if red >= 40 else "not reproduced",
-                    note="wall time per training episode, evaluation excluded, same machine and loop")
+                add(
+                    f"{a.upper()} needs 40-60% less training time per episode than {b.upper()}",
+                    "abstract, Table 3",
+                    f"{red:.1f}% less",
+                    "reproduced" if red >= 40 else "not reproduced",
+                    note="wall time per training episode, evaluation excluded, same machine and loop",
+                )
             else:
                 add(f"{a.upper()} needs 40-60% less training time than {b.upper()}", "abstract, Table 3", "-", nm)
         if have(a, "ctd4"):
             red = _reduction(study, "params_total", a, "ctd4")
             redc = _reduction(study, "params_critic", a, "ctd4")
-            add(f"{a.upper()} has 75-77% fewer parameters than CTD4", "abstract, 4.5.3",
-                f"{red:.1f}% fewer (critics alone: {redc:.1f}%)", "reproduced" if 75 <= red <= 77 else "not reproduced",
-                note="2x256 MLPs; the paper's absolute counts (~12k vs ~51-60k) do not fit 2x256 networks")
+            add(
+                f"{a.upper()} has 75-77% fewer parameters than CTD4",
+                "abstract, 4.5.3",
+                f"{red:.1f}% fewer (critics alone: {redc:.1f}%)",
+                "reproduced" if 75 <= red <= 77 else "not reproduced",
+                note="2x256 MLPs; the paper's absolute counts (~12k vs ~51-60k) do not fit 2x256 networks",
+            )
         if have(a, "sac"):
             red = _reduction(study, "critic_loss_volatility", a, "sac")
             need = 95 if a == "ce" else 98
-            add(f"{a.upper()} has >{need}% lower loss volatility than SAC", "Table 3, 4.5.5", f"{red:.1f}% lower",
+            add(
+                f"{a.upper()} has >{need}% lower loss volatility than SAC",
+                "Table 3, 4.5.5",
+                f"{red:.1f}% lower",
                 "reproduced" if red > need else "not reproduced",
-                note="critic loss: cross-entropy vs MSE are on different scales, so this ratio mixes units")
+                note="critic loss: cross-entropy vs MSE are on different scales, so this ratio mixes units",
+            )
     pend = "Pendulum-v1"
     if have("kl", "sac", "ctd4", env=pend):
         best = min(_mean(study, "q_mae", "sac", pend), _mean(study, "q_mae", "ctd4", pend))
         red = 100 * (1 - _mean(study, "q_mae", "kl", pend) / best)
-        add("KL has ~10% lower Q-value MAE on Pendulum than the best baseline", "Table 3, 4.5.4", f"{red:.1f}% lower",
-            "reproduced" if red >= 5 else "not reproduced", envs=[pend])
+        add(
+            "KL has ~10% lower Q-value MAE on Pendulum than the best baseline",
+            "Table 3, 4.5.4",
+            f"{red:.1f}% lower",
+            "reproduced" if red >= 5 else "not reproduced",
+            envs=[pend],
+        )
     else:
         add("KL has ~10% lower Q-value MAE on Pendulum", "Table 3, 4.5.4", "-", nm)
     lunar = "LunarLanderContinuous-v3"
     if (study.runs.env == lunar).any():
         r = study.runs[study.runs.env == lunar].groupby("label").eval_return_mean.mean()
-        add("KL (the proposed method) has the highest final return on LunarLander", "Table 3, 4.5.1",
-            f"best: {r.idxmax()} ({r.max():.1f})", "reproduced" if r.idxmax() in CLASSIFIERS else "not reproduced",
-            envs=[lunar])
+        add(
+            "KL (the proposed method) has the highest final return on LunarLander",
+            "Table 3, 4.5.1",
+            f"best: {r.idxmax()} ({r.max():.1f})",
+            "reproduced" if r.idxmax() in CLASSIFIERS else "not reproduced",
+            envs=[lunar],
+        )
     else:
         add("Highest final return on LunarLander", "Table 3, 4.5.1", "-", nm)
     bip = "BipedalWalker-v3"
     if (study.runs.env == bip).any():
         r = study.runs[study.runs.env == bip].groupby("label").eval_return_mean.mean()
-        add("CTD4 is best on BipedalWalker", "Table 3", f"best: {r.idxmax()} ({r.max():.1f})",
-            "reproduced" if r.idxmax() == "ctd4" else "not reproduced", envs=[bip])
+        add(
+            "CTD4 is best on BipedalWalker",
+            "Table 3",
+            f"best: {r.idxmax()} ({r.max():.1f})",
+            "reproduced" if r.idxmax() == "ctd4" else "not reproduced",
+            envs=[bip],
+        )
     else:
         add("CTD4 is best on BipedalWalker", "Table 3", "-", nm)
     if have("ce", "kl"):
@@ -232,16 +310,23 @@ def claims(study: Study) -> pd.DataFrame:
         kl = study.runs[study.runs.label == "kl"].set_index(["env", "seed"]).eval_return_mean
         common = ce.index.intersection(kl.index)
         diff = float((ce.loc[common] - kl.loc[common]).abs().max())
-        add("CE and KL behave differently (reported as two methods with different results)", "Table 3, 4.5",
+        add(
+            "CE and KL behave differently (reported as two methods with different results)",
+            "Table 3, 4.5",
             f"max |return(CE) - return(KL)| over paired seeds: {diff:.3g}",
             "not reproduced" if diff < 1.0 else "reproduced",
-            note="their gradients are identical (tested); same seed gives the same training up to float noise")
+            note="their gradients are identical (tested); same seed gives the same training up to float noise",
+        )
     for b in ("sac", "ctd4"):
         if have(b):
             mx = _mean(study, "critic_loss_max_abs", b)
             claim = {"sac": "SAC loss spikes up to ~7,000", "ctd4": "CTD4 loss spikes up to ~10,000"}[b]
-            add(claim, "Table 3", f"mean over runs of max |per-episode critic loss|: {mx:.3g}",
-                "reproduced" if mx >= 0.5 * (7000 if b == "sac" else 10000) else "not reproduced")
+            add(
+                claim,
+                "Table 3",
+                f"mean over runs of max |per-episode critic loss|: {mx:.3g}",
+                "reproduced" if mx >= 0.5 * (7000 if b == "sac" else 10000) else "not reproduced",
+            )
     tt = tests_table(study)
     for a in CLASSIFIERS:
         for b in ("sac", "ctd4"):
@@ -254,8 +339,12 @@ def claims(study: Study) -> pd.DataFrame:
                 verdict = nm
             else:
                 verdict = "reproduced" if (calls == "yes").all() and better else "not reproduced"
-            add(f"{a.upper()} final return significantly above {b.upper()} (paired t-test)", "4.5.1, 5",
-                "; ".join(f"{r.env}: t={r.t:.2f}, p={r.p:.3g}, n={r.seeds}" for r in t.itertuples()), verdict)
+            add(
+                f"{a.upper()} final return significantly above {b.upper()} (paired t-test)",
+                "4.5.1, 5",
+                "; ".join(f"{r.env}: t={r.t:.2f}, p={r.p:.3g}, n={r.seeds}" for r in t.itertuples()),
+                verdict,
+            )
     return pd.DataFrame(rows)
 
 
@@ -266,8 +355,10 @@ def _versions() -> str:
 
     import qbins
 
-    return (f"qbins {qbins.__version__}, torch {torch.__version__}, gymnasium {gymnasium.__version__}, "
-            f"numpy {np.__version__}, pandas {pd.__version__}, Python {sys.version.split()[0]}")
+    return (
+        f"qbins {qbins.__version__}, torch {torch.__version__}, gymnasium {gymnasium.__version__}, "
+        f"numpy {np.__version__}, pandas {pd.__version__}, Python {sys.version.split()[0]}"
+    )
 
 
 def make_report(study_dir: str | Path, out: str | Path) -> Path:
@@ -277,38 +368,66 @@ def make_report(study_dir: str | Path, out: str | Path) -> Path:
     figdir, tabdir = out / "figures", out / "tables"
     tabdir.mkdir(parents=True, exist_ok=True)
     palette = colours(list(dict.fromkeys(study.runs.label)))
-    tables = {"table2_hyperparameters": table2(study), "table3_comparison": table3(study),
-              "final_return": final_returns(study), "statistical_tests": tests_table(study),
-              "claims": claims(study)}
+    tables = {
+        "table2_hyperparameters": table2(study),
+        "table3_comparison": table3(study),
+        "final_return": final_returns(study),
+        "statistical_tests": tests_table(study),
+        "claims": claims(study),
+    }
     for name, df in tables.items():
         io.write_csv(tabdir / f"{name}.csv", df)
 
-    blocks = [Block("h1", "qbins reproduction report: Kim 2025, classification critics"),
-              Block("p", f"Study: {study.path}. {len(study.runs)} finished runs, {len(study.failed)} failed. "
-                         f"Scale: {_scale(study)}. Every number below is computed from the study's files.")]
-    blocks += [Block("h2", "Claims of the paper and our verdicts"),
-               Block("p", "Verdicts hold at the scale stated; 'not measurable at this scale' means the study lacks the "
-                          "tasks, agents or seeds (>= 5 for any significance call) the claim needs."),
-               Block("table", tables["claims"])]
-    blocks += [Block("h2", "Final return per task (deterministic policy, test episodes)"),
-               Block("table", tables["final_return"], "mean, sd, IQM and 95% percentile-bootstrap CI over seeds"),
-               Block("h2", "Table 3: comparison"), Block("table", tables["table3_comparison"], "means over seeds"),
-               Block("h2", "Statistical tests of final return"), Block("table", tables["statistical_tests"],
-                     "paired t-test (seed k with seed k; effect size d_z) and Welch's t-test (Cohen's d)")]
+    blocks = [
+        Block("h1", "qbins reproduction report: Kim 2025, classification critics"),
+        Block(
+            "p",
+            f"Study: {study.path}. {len(study.runs)} finished runs, {len(study.failed)} failed. "
+            f"Scale: {_scale(study)}. Every number below is computed from the study's files.",
+        ),
+    ]
+    blocks += [
+        Block("h2", "Claims of the paper and our verdicts"),
+        Block(
+            "p",
+            "Verdicts hold at the scale stated; 'not measurable at this scale' means the study lacks the "
+            "tasks, agents or seeds (>= 5 for any significance call) the claim needs.",
+        ),
+        Block("table", tables["claims"]),
+    ]
+    blocks += [
+        Block("h2", "Final return per task (deterministic policy, test episodes)"),
+        Block("table", tables["final_return"], "mean, sd, IQM and 95% percentile-bootstrap CI over seeds"),
+        Block("h2", "Table 3: comparison"),
+        Block("table", tables["table3_comparison"], "means over seeds"),
+        Block("h2", "Statistical tests of final return"),
+        Block(
+            "table",
+            tables["statistical_tests"],
+            "paired t-test (seed k with seed k; effect size d_z) and Welch's t-test (Cohen's d)",
+        ),
+    ]
     for env in dict.fromkeys(study.runs.env):
         blocks.append(Block("h2", f"Figures: {env}"))
         figs = task_figures(env, study.metrics, study.runs, figdir, palette)
         for kind, paths in figs.items():
             blocks.append(Block("figure", paths[0], f"{env}: {kind.replace('_', ' ')}"))
-    blocks += [Block("h2", "Table 2: hyperparameters used (read from the runs' configs)"),
-               Block("table", tables["table2_hyperparameters"])]
+    blocks += [
+        Block("h2", "Table 2: hyperparameters used (read from the runs' configs)"),
+        Block("table", tables["table2_hyperparameters"]),
+    ]
     if len(study.failed):
         blocks += [Block("h2", "Failed runs"), Block("table", study.failed[["run", "error"]])]
     cmd = "qbins report " + str(study.path)
-    blocks += [Block("h2", "How this was run"),
-               Block("p", f"Versions: {_versions()}. Machine: {platform.platform()}, {platform.processor() or 'cpu'}, "
-                          f"{__import__('os').cpu_count()} cores. Report command: {cmd} --out {out}."),
-               Block("p", "Study runs: see study.json in the study directory (one entry per run, with overrides).")]
+    blocks += [
+        Block("h2", "How this was run"),
+        Block(
+            "p",
+            f"Versions: {_versions()}. Machine: {platform.platform()}, {platform.processor() or 'cpu'}, "
+            f"{__import__('os').cpu_count()} cores. Report command: {cmd} --out {out}.",
+        ),
+        Block("p", "Study runs: see study.json in the study directory (one entry per run, with overrides)."),
+    ]
 
     md = to_markdown(blocks, out)
     (out / "report.md").write_text(md)

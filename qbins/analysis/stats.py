@@ -20,16 +20,28 @@ def bootstrap_ci(x, statistic=np.mean, level: float = 0.95, seed: int = 0, n: in
     if x.size < 2 or np.all(x == x[0]):
         v = float(x[0]) if x.size else float("nan")
         return (v, v) if x.size else (float("nan"), float("nan"))
-    res = stats.bootstrap((x,), statistic, confidence_level=level, n_resamples=n, method="percentile",
-                          random_state=np.random.default_rng(seed))
+    res = stats.bootstrap(
+        (x,),
+        statistic,
+        confidence_level=level,
+        n_resamples=n,
+        method="percentile",
+        random_state=np.random.default_rng(seed),
+    )
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 def describe(x) -> dict[str, float]:
     x = np.asarray(x, dtype=float)
     lo, hi = bootstrap_ci(x)
-    return {"n": int(x.size), "mean": float(x.mean()) if x.size else float("nan"),
-            "std": float(x.std(ddof=1)) if x.size > 1 else float("nan"), "iqm": iqm(x), "ci_low": lo, "ci_high": hi}
+    return {
+        "n": int(x.size),
+        "mean": float(x.mean()) if x.size else float("nan"),
+        "std": float(x.std(ddof=1)) if x.size > 1 else float("nan"),
+        "iqm": iqm(x),
+        "ci_low": lo,
+        "ci_high": hi,
+    }
 
 
 def paired_test(a, b) -> dict[str, float]:

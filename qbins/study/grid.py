@@ -17,11 +17,15 @@ ALL_AGENTS = ("ce", "kl", "sac", "td3", "ctd4")
 # steps=None keeps each task preset's own budget.
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(
-        envs=("Pendulum-v1",), agents=ALL_AGENTS, seeds=(1, 2),
+        envs=("Pendulum-v1",),
+        agents=ALL_AGENTS,
+        seeds=(1, 2),
         sets=dict(steps=2_000, warmup_steps=500, eval_every=1_000, eval_episodes=3, test_episodes=5, q_episodes=2),
     ),
     "quick": dict(
-        envs=("Pendulum-v1",), agents=ALL_AGENTS, seeds=(1, 2, 3),
+        envs=("Pendulum-v1",),
+        agents=ALL_AGENTS,
+        seeds=(1, 2, 3),
         sets=dict(steps=10_000, eval_every=1_000, eval_episodes=5, test_episodes=20, q_episodes=5),
     ),
     "paper": dict(envs=PAPER_TASKS, agents=ALL_AGENTS, seeds=tuple(range(1, 31)), sets=dict(test_episodes=100)),
@@ -34,9 +38,11 @@ def _main(agents):
 
 def _ablation(agents):
     # classification alone / lower bound alone / both (spec: "Q-value lower bound")
-    return [("ce_lb-none", "ce", dict(lower_bound="none")),
-            ("sac_lb-episodic", "sac", dict(lower_bound="episodic")),
-            ("ce_lb-episodic", "ce", dict(lower_bound="episodic"))]
+    return [
+        ("ce_lb-none", "ce", dict(lower_bound="none")),
+        ("sac_lb-episodic", "sac", dict(lower_bound="episodic")),
+        ("ce_lb-episodic", "ce", dict(lower_bound="episodic")),
+    ]
 
 
 def _batch_size(agents):
@@ -82,8 +88,15 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return tuple(sorted(seeds))
 
 
-def expand(study: str = "main", preset: str | None = None, envs=None, agents=None, seeds=None,
-           steps: int | None = None, sets: dict[str, Any] | None = None) -> list[RunSpec]:
+def expand(
+    study: str = "main",
+    preset: str | None = None,
+    envs=None,
+    agents=None,
+    seeds=None,
+    steps: int | None = None,
+    sets: dict[str, Any] | None = None,
+) -> list[RunSpec]:
     """All runs of ``study`` at ``preset`` scale; explicit arguments replace the preset's."""
     if study not in STUDIES:
         raise QbinsError(f"unknown study {study!r}: allowed {', '.join(STUDIES)}")

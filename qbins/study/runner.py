@@ -24,8 +24,19 @@ from qbins import io
 from qbins.errors import QbinsError
 from qbins.study.grid import RunSpec
 
-REQUIRED = ("agent", "env", "seed", "total_steps", "wall_time_s", "train_steps_per_s", "params_actor",
-            "params_critic", "eval_return_mean", "eval_return_std", "eval_episodes")
+REQUIRED = (
+    "agent",
+    "env",
+    "seed",
+    "total_steps",
+    "wall_time_s",
+    "train_steps_per_s",
+    "params_actor",
+    "params_critic",
+    "eval_return_mean",
+    "eval_return_std",
+    "eval_episodes",
+)
 EXECUTORS = ("local", "ray")
 
 
@@ -70,8 +81,15 @@ class StudyResult:
 
 
 def _row(spec: RunSpec, out: Path, result: dict[str, Any]) -> dict[str, Any]:
-    meta = {"run": spec.name, "env": spec.env, "label": spec.label, "agent": spec.agent, "seed": spec.seed,
-            "path": str(spec.path(out).relative_to(out)), "overrides": json.dumps(dict(spec.overrides))}
+    meta = {
+        "run": spec.name,
+        "env": spec.env,
+        "label": spec.label,
+        "agent": spec.agent,
+        "seed": spec.seed,
+        "path": str(spec.path(out).relative_to(out)),
+        "overrides": json.dumps(dict(spec.overrides)),
+    }
     result = {k: v for k, v in result.items() if k not in ("traceback", "agent", "env", "seed")}
     return {**meta, **result}
 
@@ -102,8 +120,11 @@ class _Display:
             new = self.done - self.started
             eta = f"{(time.perf_counter() - self.t0) / new * (self.total - self.done):.0f}s" if new else "n/a"
             last = f"; {finished.name}: {status}" if finished else ""
-            print(f"study {self.done}/{self.total} done, {self.failed} failed, ETA {eta}{last}; running: {names}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"study {self.done}/{self.total} done, {self.failed} failed, ETA {eta}{last}; running: {names}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -138,8 +159,7 @@ def _ray(todo: list[RunSpec], out: Path, workers: int, address: str | None):
         raise QbinsError("--executor ray needs Ray: pip install 'qbins[ray]'") from None
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
-                 log_to_driver=False)
+        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1)(run_one)
         pending = {task.remote(spec, str(out)): spec for spec in todo}
@@ -153,8 +173,14 @@ def _ray(todo: list[RunSpec], out: Path, workers: int, address: str | None):
             ray.shutdown()
 
 
-def run_study(specs: list[RunSpec], out: str | Path, executor: str = "local", workers: int | None = None,
-              address: str | None = None, progress: bool | None = None) -> StudyResult:
+def run_study(
+    specs: list[RunSpec],
+    out: str | Path,
+    executor: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    progress: bool | None = None,
+) -> StudyResult:
     """Run every spec not yet finished; write ``out/study.json`` and ``out/results.csv``."""
     if executor not in EXECUTORS:
         raise QbinsError(f"unknown executor {executor!r}: allowed {', '.join(EXECUTORS)}")

@@ -1,0 +1,149 @@
+"""Report: statistics against SciPy, claims on a fabricated study, figures, smoke report."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sps
+
+from qbins.analysis import stats
+from qbins.analysis.load import load_study
+from qbins.analysis.report import claims, make_report
+from qbins.config import resolve
+from qbins.study import expand, run_study
+
+A = np.array([1.0, 2.0, 3.5, 4.0, 6.0, 7.5])
+B = np.array([0.5, 2.5, 2.0, 3.0, 4.0, 5.0])
+
+
+def test_paired_and_welch_against_scipy():
+    p = stats.paired_test(A, B)
+    ref = sps.ttest_rel(A, B)
+    assert np.isclose(p["t"], ref.statistic) and np.isclose(p["p"], ref.pvalue) and p["n"] == 6
+    assert np.isclose(p["effect"], (A - B).mean() / (A - B).std(ddof=1))
+    w = stats.welch_test(A, B)
+    ref = sps.ttest_ind(A, B, equal_var=False)
+    assert np.isclose(w["t"], ref.statistic) and np.isclose(w["p"], ref.pvalue)
+    assert np.isclose(w["effect"], (A.mean() - B.mean()) / np.sqrt((A.var(ddof=1) + B.var(ddof=1)) / 2))
+
+
+def test_iqm_ci_and_significance_rules():
+    assert np.isclose(stats.iqm([1, 2, 3, 4, 5, 6, 7, 100]), np.mean([3, 4, 5, 6]))
+    lo, hi = stats.bootstrap_ci(A)
+    assert lo < A.mean() < hi
+    assert stats.significant({"n": 4, "p": 1e-9}) is None  # too few seeds to call
+    assert stats.significant({"n": 6, "p": 0.01}) is True
+    assert stats.significant({"n": 6, "p": 0.2}) is False
+
+
+def fabricate(root, labels, seeds=range(1, 7)):
+    """A study directory written by hand: ce is 70% faster per episode than sac, with known params."""
+    rng = np.random.default_rng(0)
+    facts = {
+        "ce": dict(t=0.3, params=147_252, ret=-150.0),
+        "kl": dict(t=0.3, params=147_252, ret=-150.0),
+        "sac": dict(t=1.0, params=202_000, ret=-300.0),
+        "ctd4": dict(t=1.1, params=471_047, ret=-400.0),
+    }
+    rows = []
+    for lab in labels:
+        for s in seeds:
+            d = root / "Pendulum-v1" / lab / f"seed_{s}"
+            d.mkdir(parents=True)
+            (d / "config.json").write_text(json.dumps(resolve(lab, "Pendulum-v1", {"seed": s}).to_dict()))
+            f = facts[lab]
+            ret = f["ret"] + rng.normal(0, 5)
+            if lab == "kl":
+                ret = rows[[r["label"] for r in rows].index("ce") + s - 1]["eval_return_mean"]
+            m = [("train", 200 * e, e, f["t"] * e, "critic_loss", 1.0 + rng.normal()) for e in range(1, 6)]
+            m += [("train", 200 * e, e, f["t"] * e, "episode_time_s", f["t"]) for e in range(1, 6)]
+            m += [("eval", 1000, 5, 1.0, "return_mean", ret)]
+            pd.DataFrame(m, columns=["split", "step", "episode", "wall_time_s", "metric", "value"]).to_csv(
+                d / "metrics.csv", index=False
+            )
+            rows.append(
+                dict(
+                    run=f"Pendulum-v1/{lab}/seed_{s}",
+                    env="Pendulum-v1",
+                    label=lab,
+                    agent=lab,
+                    seed=s,
+                    path=f"Pendulum-v1/{lab}/seed_{s}",
+                    status="ok",
+                    total_steps=1000,
+                    train_time_per_episode_s=f["t"],
+                    params_total=f["params"],
+                    params_critic=f["params"] - 67_000,
+                    eval_return_mean=ret,
+                    q_mae=10.0,
+                    critic_loss_volatility=1.0,
+                    critic_loss_max_abs=3.0,
+                    train_steps_per_s=100.0,
+                )
+            )
+    pd.DataFrame(rows).to_csv(root / "results.csv", index=False)
+
+
+def test_claims_on_a_synthetic_study_with_known_answers(tmp_path):
+    fabricate(tmp_path, ["ce", "kl", "sac", "ctd4"])
+    c = claims(load_study(tmp_path)).set_index("claim")
+    row = c.loc["CE needs 40-60% less training time per episode than SAC"]
+    assert row.measured == "70.0% less" and row.verdict == "reproduced"
+    params = c.loc["CE has 75-77% fewer parameters than CTD4"]
+    assert params.measured.startswith("68.7% fewer") and params.verdict == "not reproduced"
+    same = c.loc["CE and KL behave differently (reported as two methods with different results)"]
+    assert same.verdict == "not reproduced"
+    sig = c.loc["CE final return significantly above SAC (paired t-test)"]
+    assert sig.verdict == "reproduced"  # 6 seeds, -150 vs -300 with sd 5
+    assert c.loc["Highest final return on LunarLander"].verdict == "not measurable at this scale"
+
+
+def test_too_few_seeds_are_not_called(tmp_path):
+    fabricate(tmp_path, ["ce", "sac"], seeds=range(1, 4))
+    c = claims(load_study(tmp_path)).set_index("claim")
+    assert c.loc["CE final return significantly above SAC (paired t-test)"].verdict == "not measurable at this scale"
+
+
+def test_report_files_on_a_fabricated_study(tmp_path):
+    fabricate(tmp_path / "s", ["ce", "sac", "ctd4"])
+    md = make_report(tmp_path / "s", tmp_path / "r")
+    text = md.read_text()
+    assert "Claims of the paper" in text and "Table 2" in text
+    figs = list((tmp_path / "r" / "figures").glob("*"))
+    kinds = {"losses", "learning_curve", "final_return", "train_time", "summary"}
+    for kind in kinds:
+        for ext in ("png", "svg"):
+            f = tmp_path / "r" / "figures" / f"Pendulum-v1_{kind}.{ext}"
+            assert f in figs and f.stat().st_size > 1000
+    for t in ["table2_hyperparameters", "table3_comparison", "final_return", "statistical_tests", "claims"]:
+        assert len(pd.read_csv(tmp_path / "r" / "tables" / f"{t}.csv")) > 0
+    html = (tmp_path / "r" / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len(kinds)
+
+
+def test_report_on_real_study_runs(tmp_path):
+    sets = dict(
+        steps=250,
+        warmup_steps=100,
+        batch_size=16,
+        hidden=(16, 16),
+        test_episodes=1,
+        q_episodes=1,
+        eval_every=125,
+        eval_episodes=1,
+        buffer_size=500,
+    )
+    specs = expand(envs=["Pendulum-v1"], agents=["ce", "kl", "sac"], seeds=(1, 2), sets=sets)
+    run_study(specs, tmp_path / "s", workers=2, progress=False)
+    make_report(tmp_path / "s", tmp_path / "r")
+    c = pd.read_csv(tmp_path / "r" / "tables" / "claims.csv")
+    assert "CE needs 40-60% less training time per episode than SAC" in set(c.claim)
+    assert (tmp_path / "r" / "figures" / "Pendulum-v1_learning_curve.png").stat().st_size > 1000
+
+
+def test_report_errors(tmp_path):
+    from qbins.errors import QbinsError
+
+    with pytest.raises(QbinsError, match="no results.csv"):
+        load_study(tmp_path)
