@@ -115,7 +115,7 @@ def _report(args: argparse.Namespace) -> int:
     if not Path(args.study_dir).is_dir():
         raise QbinsError(f"study directory {args.study_dir!r} does not exist")
     out = args.out or str(Path(args.study_dir) / "report")
-    md = make_report(args.study_dir, out)
+    md = make_report(args.study_dir, out, markdown_copy=getattr(args, "markdown", None))
     print(f"report: {md} and {Path(out) / 'report.html'}")
     return 0
 
@@ -138,8 +138,24 @@ def _reproduce(args: argparse.Namespace) -> int:
     )
     rc = _study(args_study)
     report_out = args.report_out or str(Path(study_out) / "report")
-    _report(argparse.Namespace(study_dir=study_out, out=report_out))
+    _report(argparse.Namespace(study_dir=study_out, out=report_out, markdown=args.markdown))
     return rc
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from qbins.bench import run_bench, to_markdown
+
+    for name in ("steps", "repeats", "warmup"):
+        if getattr(args, name) <= 0:
+            raise QbinsError(f"--{name} {getattr(args, name)} is invalid: must be a positive integer")
+    table = run_bench(args.agents, steps=args.steps, warmup=args.warmup, repeats=args.repeats,
+                      threads=args.threads, out=args.out)
+    md = to_markdown(table, "qbins bench " + " ".join(sys.argv[2:]))
+    print(md)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(md)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,16 +214,28 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="figures, tables, statistics and claim verdicts from a study directory")
     rp.add_argument("study_dir")
     rp.add_argument("--out", default=None, help="report directory (default STUDY_DIR/report)")
+    rp.add_argument("--markdown", default=None, help="also write the Markdown here (e.g. docs/reproduction.md)")
     rp.set_defaults(func=_report)
 
     rr = sub.add_parser("reproduce", help="run a study preset, then its report")
     rr.add_argument("--preset", choices=list(PRESETS), default="quick")
     rr.add_argument("--out", default=None, help="study directory (default runs/reproduce-PRESET)")
     rr.add_argument("--report-out", default=None, help="report directory (default STUDY/report)")
+    rr.add_argument("--markdown", default=None, help="also write the Markdown here (e.g. docs/reproduction.md)")
     rr.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field in every run")
     rr.add_argument("--executor", choices=["local", "ray"], default="local")
     rr.add_argument("--workers", type=int, default=None)
     rr.set_defaults(func=_reproduce)
+
+    b = sub.add_parser("bench", help="time qbins agents and SB3 / sbx peers side by side on this machine")
+    b.add_argument("--agents", nargs="+", default=["ce", "sac", "td3", "ctd4"])
+    b.add_argument("--steps", type=int, default=2000, help="timed env steps after the warm-up")
+    b.add_argument("--warmup", type=int, default=1000)
+    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    b.add_argument("--out", default="runs/bench", help="where bench.csv / bench.json go")
+    b.add_argument("--markdown", default=None, help="also write the table as Markdown (docs/performance.md)")
+    b.set_defaults(func=_bench)
     return p
 
 

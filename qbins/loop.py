@@ -131,6 +131,8 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         ep_return += float(reward)
         ep_len += 1
         obs = next_obs
+        if step == cfg.warmup_steps:
+            t_learn_start, eval_at_learn_start = time.perf_counter(), eval_time
         if step > cfg.warmup_steps and len(buffer) >= cfg.batch_size:
             for k, v in agent.update(buffer.sample(cfg.batch_size, sampler)).items():
                 sums[k] = sums[k] + v if k in sums else v
@@ -159,7 +161,13 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         bar.update(step, last_return)
     bar.close()
     train_time += time.perf_counter() - ep_start if ep_len else 0.0
-    wall_train = time.perf_counter() - t_train_start - eval_time
+    t_end = time.perf_counter()
+    wall_train = t_end - t_train_start - eval_time
+    learn_steps = cfg.steps - min(cfg.warmup_steps, cfg.steps)
+    if learn_steps > 0 and cfg.warmup_steps > 0:
+        learn_time = t_end - t_learn_start - (eval_time - eval_at_learn_start)
+    else:
+        learn_time = wall_train
 
     test = np.array([])
     if cfg.test_episodes > 0:
@@ -189,6 +197,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         "episodes": ep,
         "wall_time_s": wall_train,
         "train_steps_per_s": cfg.steps / wall_train if wall_train > 0 else float("nan"),
+        "learn_steps_per_s": learn_steps / learn_time if learn_steps > 0 and learn_time > 0 else float("nan"),
         "params_actor": agent.params_actor(),
         "params_critic": agent.params_critic(),
         "params_total": agent.params_actor() + agent.params_critic(),

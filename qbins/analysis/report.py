@@ -8,6 +8,7 @@ report.md, a self-contained report.html (figures embedded), figures/ (PNG and SV
 from __future__ import annotations
 
 import base64
+import os
 import html
 import platform
 import sys
@@ -361,8 +362,12 @@ def _versions() -> str:
     )
 
 
-def make_report(study_dir: str | Path, out: str | Path) -> Path:
-    """Write the report of ``study_dir`` to ``out``; returns the path of report.md."""
+def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Path | None = None) -> Path:
+    """Write the report of ``study_dir`` to ``out``; returns the path of report.md.
+
+    ``markdown_copy``: also write the Markdown there, with figure links relative to it
+    (how ``docs/reproduction.md`` is made).
+    """
     study = load_study(study_dir)
     out = Path(out)
     figdir, tabdir = out / "figures", out / "tables"
@@ -424,12 +429,17 @@ def make_report(study_dir: str | Path, out: str | Path) -> Path:
         Block(
             "p",
             f"Versions: {_versions()}. Machine: {platform.platform()}, {platform.processor() or 'cpu'}, "
-            f"{__import__('os').cpu_count()} cores. Report command: {cmd} --out {out}.",
+            f"{os.cpu_count()} cores. Report command: {cmd} --out {out}.",
         ),
         Block("p", "Study runs: see study.json in the study directory (one entry per run, with overrides)."),
     ]
 
     md = to_markdown(blocks, out)
     (out / "report.md").write_text(md)
+    if markdown_copy is not None:
+        copy = Path(markdown_copy)
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        rel = to_markdown(blocks, out).replace("](figures/", f"]({os.path.relpath(figdir, copy.parent)}/")
+        copy.write_text(rel)
     (out / "report.html").write_text(to_html(blocks, "qbins reproduction report"))
     return out / "report.md"

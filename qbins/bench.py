@@ -1,0 +1,177 @@
+"""``qbins bench``: qbins agents and their peers (SB3, sbx) timed side by side, one machine, one run.
+
+Every contender trains Pendulum-v1 with 2x256 MLPs, batch 256, one update per env step after the
+same warm-up of random actions; "env steps/s" counts the steps after the warm-up (env stepping,
+acting, storing and updating). "updates/s" times the update alone on a filled buffer. FLOPs per
+update are counted by ``torch.utils.flop_counter`` (forward and backward of every matmul); the
+roofline is the machine's measured fp32 matmul rate.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from qbins import io
+
+ENV = "Pendulum-v1"
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 20) -> float:
+    """Measured fp32 matmul GFLOP/s of this machine (square n x n)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(3):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def _filled_agent(agent_name: str, batch: int):
+    import qbins
+    from qbins.agents import build_agent
+    from qbins.buffer import ReplayBuffer
+
+    cfg = qbins.make_config(agent_name, ENV, batch_size=batch)
+    agent = build_agent(cfg, 3, 1)
+    buf = ReplayBuffer(5000, 3, 1, cfg.gamma)
+    for _ in range(5000):
+        buf.add(np.random.randn(3), np.random.uniform(-1, 1, 1), -np.random.rand(), np.random.randn(3), False)
+    return agent, buf
+
+
+def update_rate(agent_name: str, updates: int, batch: int = 256) -> float:
+    agent, buf = _filled_agent(agent_name, batch)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        agent.update(buf.sample(batch, g))
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        agent.update(buf.sample(batch, g))
+    return updates / (time.perf_counter() - t0)
+
+
+def update_flops(agent_name: str, batch: int = 256) -> float:
+    """FLOPs of one update (averaged over ``policy_delay`` updates), counted by torch."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    agent, buf = _filled_agent(agent_name, batch)
+    delay = agent.cfg.policy_delay
+    with FlopCounterMode(display=False) as fc:
+        for _ in range(delay):
+            agent.update(buf.sample(batch))
+    return fc.get_total_flops() / delay
+
+
+def qbins_env_rate(agent_name: str, warmup: int, steps: int) -> float:
+    import qbins
+
+    run = qbins.train(agent_name, ENV, steps=warmup + steps, warmup_steps=warmup, eval_every=0, test_episodes=0,
+                      q_episodes=0)
+    return run.summary["learn_steps_per_s"]
+
+
+def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
+    try:
+        import stable_baselines3 as sb3
+        from stable_baselines3.common.callbacks import BaseCallback
+    except ImportError:
+        return None
+
+    class Clock(BaseCallback):
+        t_learn = None
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps == warmup:
+                Clock.t_learn = time.perf_counter()
+            return True
+
+    cls = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo]
+    model = cls("MlpPolicy", ENV, learning_starts=warmup, batch_size=256, train_freq=1, gradient_steps=1,
+                policy_kwargs=dict(net_arch=[256, 256]), seed=1, device="cpu", verbose=0)
+    model.learn(warmup + steps, callback=Clock())
+    return steps / (time.perf_counter() - Clock.t_learn)
+
+
+def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
+    try:
+        import sbx
+    except ImportError:
+        return None
+    cls = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]
+    model = cls("MlpPolicy", ENV, learning_starts=warmup, batch_size=256, policy_kwargs=dict(net_arch=[256, 256]),
+                seed=1, verbose=0)
+    t0 = time.perf_counter()
+    model.learn(warmup)
+    t1 = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - t1) if t1 > t0 else None
+
+
+def run_bench(agents=("ce", "sac", "td3", "ctd4"), steps: int = 2000, warmup: int = 1000, repeats: int = 3,
+              updates: int = 300, threads: int = 0, out: str | Path | None = None) -> pd.DataFrame:
+    """Time every contender ``repeats`` times; returns (and writes) the table."""
+    if threads:
+        torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    peak = matmul_gflops()
+    rows: list[dict[str, Any]] = []
+    contenders = [(f"qbins {a}", lambda a=a: qbins_env_rate(a, warmup, steps), a) for a in agents]
+    contenders += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
+    contenders += [("sbx SAC", lambda: sbx_env_rate("SAC", warmup, steps), None)]
+    for name, fn, agent in contenders:
+        rates = []
+        for _ in range(repeats):
+            r = fn()
+            if r is None:
+                break
+            rates.append(r)
+        if not rates:
+            rows.append({"contender": name, "note": "not installed: skipped"})
+            print(f"{name}: not installed, skipped", flush=True)
+            continue
+        row = {"contender": name, "env_steps_per_s": statistics.median(rates), "min": min(rates), "max": max(rates),
+               "repeats": len(rates)}
+        if agent is not None:
+            ups = [update_rate(agent, updates) for _ in range(repeats)]
+            flops = update_flops(agent)
+            row.update(updates_per_s=statistics.median(ups), mflop_per_update=flops / 1e6,
+                       roofline_pct=100 * flops * statistics.median(ups) / (peak * 1e9))
+        rows.append(row)
+        print(json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+    table = pd.DataFrame(rows)
+    ref = table.loc[table.contender == "SB3 SAC", "env_steps_per_s"]
+    if len(ref) and pd.notna(ref.iloc[0]):
+        table["x_sb3_sac"] = table.env_steps_per_s / ref.iloc[0]
+    table.attrs = {"peak_gflops": peak, "machine": f"{platform.platform()}, {torch.get_num_threads()} torch threads",
+                   "torch": torch.__version__, "steps": steps, "warmup": warmup, "repeats": repeats}
+    if out is not None:
+        out = Path(out)
+        io.write_csv(out / "bench.csv", table)
+        io.write_json(out / "bench.json", {"meta": table.attrs, "rows": table.to_dict(orient="records")})
+    return table
+
+
+def to_markdown(table: pd.DataFrame, command: str) -> str:
+    meta = table.attrs
+    cols = [c for c in ["contender", "env_steps_per_s", "min", "max", "x_sb3_sac", "updates_per_s",
+                        "mflop_per_update", "roofline_pct", "note"] if c in table]
+    lines = ["# Performance", "", f"Command: `{command}`", "",
+             f"Machine: {meta['machine']}; torch {meta['torch']}; measured fp32 matmul peak "
+             f"{meta['peak_gflops']:.0f} GFLOP/s. Pendulum-v1, 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
+             f"then {meta['steps']} timed steps; median of {meta['repeats']} repetitions (min, max).", "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for row in table[cols].itertuples(index=False):
+        cells = ["" if (isinstance(v, float) and np.isnan(v)) else (f"{v:.2f}" if isinstance(v, float) else str(v))
+                 for v in row]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
