@@ -49,8 +49,10 @@ def _filled_agent(agent_name: str, batch: int):
     return agent, buf
 
 
-def update_rate(agent_name: str, updates: int, batch: int = 256) -> float:
+def update_rate(agent_name: str, updates: int, batch: int = 256, compile: bool = False) -> float:
     agent, buf = _filled_agent(agent_name, batch)
+    if compile:
+        agent.enable_compile()
     g = torch.Generator().manual_seed(0)
     for _ in range(20):
         agent.update(buf.sample(batch, g))
@@ -72,12 +74,20 @@ def update_flops(agent_name: str, batch: int = 256) -> float:
     return fc.get_total_flops() / delay
 
 
-def qbins_env_rate(agent_name: str, warmup: int, steps: int) -> float:
+def qbins_env_rate(agent_name: str, warmup: int, steps: int, compile: bool = False) -> float:
     import qbins
 
-    run = qbins.train(agent_name, ENV, steps=warmup + steps, warmup_steps=warmup, eval_every=0, test_episodes=0,
-                      q_episodes=0)
-    return run.summary["learn_steps_per_s"]
+    run = qbins.train(
+        agent_name,
+        ENV,
+        steps=warmup + steps,
+        warmup_steps=warmup,
+        eval_every=0,
+        test_episodes=0,
+        q_episodes=0,
+        compile=compile,
+    )
+    return run.summary["learn_steps_per_s"]  # compile time excluded (reported by the run)
 
 
 def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
@@ -96,8 +106,18 @@ def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
             return True
 
     cls = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo]
-    model = cls("MlpPolicy", ENV, learning_starts=warmup, batch_size=256, train_freq=1, gradient_steps=1,
-                policy_kwargs=dict(net_arch=[256, 256]), seed=1, device="cpu", verbose=0)
+    model = cls(
+        "MlpPolicy",
+        ENV,
+        learning_starts=warmup,
+        batch_size=256,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs=dict(net_arch=[256, 256]),
+        seed=1,
+        device="cpu",
+        verbose=0,
+    )
     model.learn(warmup + steps, callback=Clock())
     return steps / (time.perf_counter() - Clock.t_learn)
 
@@ -108,8 +128,15 @@ def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
     except ImportError:
         return None
     cls = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]
-    model = cls("MlpPolicy", ENV, learning_starts=warmup, batch_size=256, policy_kwargs=dict(net_arch=[256, 256]),
-                seed=1, verbose=0)
+    model = cls(
+        "MlpPolicy",
+        ENV,
+        learning_starts=warmup,
+        batch_size=256,
+        policy_kwargs=dict(net_arch=[256, 256]),
+        seed=1,
+        verbose=0,
+    )
     t0 = time.perf_counter()
     model.learn(warmup)
     t1 = time.perf_counter()
@@ -117,15 +144,26 @@ def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
     return steps / (time.perf_counter() - t1) if t1 > t0 else None
 
 
-def run_bench(agents=("ce", "sac", "td3", "ctd4"), steps: int = 2000, warmup: int = 1000, repeats: int = 3,
-              updates: int = 300, threads: int = 0, out: str | Path | None = None) -> pd.DataFrame:
+def run_bench(
+    agents=("ce", "sac", "td3", "ctd4"),
+    steps: int = 2000,
+    warmup: int = 1000,
+    repeats: int = 3,
+    updates: int = 300,
+    threads: int = 0,
+    out: str | Path | None = None,
+    compiled=("ce",),
+) -> pd.DataFrame:
     """Time every contender ``repeats`` times; returns (and writes) the table."""
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     peak = matmul_gflops()
     rows: list[dict[str, Any]] = []
-    contenders = [(f"qbins {a}", lambda a=a: qbins_env_rate(a, warmup, steps), a) for a in agents]
+    contenders = [(f"qbins {a}", lambda a=a: qbins_env_rate(a, warmup, steps), (a, False)) for a in agents]
+    contenders += [
+        (f"qbins {a} --compile", lambda a=a: qbins_env_rate(a, warmup, steps, True), (a, True)) for a in compiled
+    ]
     contenders += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
     contenders += [("sbx SAC", lambda: sbx_env_rate("SAC", warmup, steps), None)]
     for name, fn, agent in contenders:
@@ -139,21 +177,35 @@ def run_bench(agents=("ce", "sac", "td3", "ctd4"), steps: int = 2000, warmup: in
             rows.append({"contender": name, "note": "not installed: skipped"})
             print(f"{name}: not installed, skipped", flush=True)
             continue
-        row = {"contender": name, "env_steps_per_s": statistics.median(rates), "min": min(rates), "max": max(rates),
-               "repeats": len(rates)}
+        row = {
+            "contender": name,
+            "env_steps_per_s": statistics.median(rates),
+            "min": min(rates),
+            "max": max(rates),
+            "repeats": len(rates),
+        }
         if agent is not None:
-            ups = [update_rate(agent, updates) for _ in range(repeats)]
-            flops = update_flops(agent)
-            row.update(updates_per_s=statistics.median(ups), mflop_per_update=flops / 1e6,
-                       roofline_pct=100 * flops * statistics.median(ups) / (peak * 1e9))
+            ups = [update_rate(agent[0], updates, compile=agent[1]) for _ in range(repeats)]
+            flops = update_flops(agent[0])
+            row.update(
+                updates_per_s=statistics.median(ups),
+                mflop_per_update=flops / 1e6,
+                roofline_pct=100 * flops * statistics.median(ups) / (peak * 1e9),
+            )
         rows.append(row)
         print(json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
     table = pd.DataFrame(rows)
     ref = table.loc[table.contender == "SB3 SAC", "env_steps_per_s"]
     if len(ref) and pd.notna(ref.iloc[0]):
         table["x_sb3_sac"] = table.env_steps_per_s / ref.iloc[0]
-    table.attrs = {"peak_gflops": peak, "machine": f"{platform.platform()}, {torch.get_num_threads()} torch threads",
-                   "torch": torch.__version__, "steps": steps, "warmup": warmup, "repeats": repeats}
+    table.attrs = {
+        "peak_gflops": peak,
+        "machine": f"{platform.platform()}, {torch.get_num_threads()} torch threads",
+        "torch": torch.__version__,
+        "steps": steps,
+        "warmup": warmup,
+        "repeats": repeats,
+    }
     if out is not None:
         out = Path(out)
         io.write_csv(out / "bench.csv", table)
@@ -163,15 +215,37 @@ def run_bench(agents=("ce", "sac", "td3", "ctd4"), steps: int = 2000, warmup: in
 
 def to_markdown(table: pd.DataFrame, command: str) -> str:
     meta = table.attrs
-    cols = [c for c in ["contender", "env_steps_per_s", "min", "max", "x_sb3_sac", "updates_per_s",
-                        "mflop_per_update", "roofline_pct", "note"] if c in table]
-    lines = ["# Performance", "", f"Command: `{command}`", "",
-             f"Machine: {meta['machine']}; torch {meta['torch']}; measured fp32 matmul peak "
-             f"{meta['peak_gflops']:.0f} GFLOP/s. Pendulum-v1, 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
-             f"then {meta['steps']} timed steps; median of {meta['repeats']} repetitions (min, max).", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    cols = [
+        c
+        for c in [
+            "contender",
+            "env_steps_per_s",
+            "min",
+            "max",
+            "x_sb3_sac",
+            "updates_per_s",
+            "mflop_per_update",
+            "roofline_pct",
+            "note",
+        ]
+        if c in table
+    ]
+    lines = [
+        "# Performance",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Machine: {meta['machine']}; torch {meta['torch']}; measured fp32 matmul peak "
+        f"{meta['peak_gflops']:.0f} GFLOP/s. Pendulum-v1, 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
+        f"then {meta['steps']} timed steps; median of {meta['repeats']} repetitions (min, max).",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
     for row in table[cols].itertuples(index=False):
-        cells = ["" if (isinstance(v, float) and np.isnan(v)) else (f"{v:.2f}" if isinstance(v, float) else str(v))
-                 for v in row]
+        cells = [
+            "" if (isinstance(v, float) and np.isnan(v)) else (f"{v:.2f}" if isinstance(v, float) else str(v))
+            for v in row
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

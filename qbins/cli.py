@@ -22,6 +22,10 @@ def _train(args: argparse.Namespace) -> int:
     for key in ("seed", "steps"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
+    if args.compile:
+        overrides["compile"] = True
+    if args.device is not None:
+        overrides["device"] = args.device
     if args.no_eval:
         overrides.update(eval_every=0, test_episodes=0)
     if not args.dry_run and overrides.get("steps", 1) <= 0:
@@ -148,8 +152,15 @@ def _bench(args: argparse.Namespace) -> int:
     for name in ("steps", "repeats", "warmup"):
         if getattr(args, name) <= 0:
             raise QbinsError(f"--{name} {getattr(args, name)} is invalid: must be a positive integer")
-    table = run_bench(args.agents, steps=args.steps, warmup=args.warmup, repeats=args.repeats,
-                      threads=args.threads, out=args.out)
+    table = run_bench(
+        args.agents,
+        steps=args.steps,
+        warmup=args.warmup,
+        repeats=args.repeats,
+        threads=args.threads,
+        out=args.out,
+        compiled=args.compiled,
+    )
     md = to_markdown(table, "qbins bench " + " ".join(sys.argv[2:]))
     print(md)
     if args.markdown:
@@ -181,6 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default=None, help="run directory to write")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
     t.add_argument("--no-eval", action="store_true", help="skip periodic and final evaluation (for timing)")
+    t.add_argument("--compile", action="store_true", help="compile the whole update (ce, kl, td3, ctd4)")
+    t.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default cpu)")
     t.add_argument("--dry-run", action="store_true", help="print the networks and parameter counts, do not train")
     t.set_defaults(func=_train)
 
@@ -232,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=2000, help="timed env steps after the warm-up")
     b.add_argument("--warmup", type=int, default=1000)
     b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--compiled", nargs="*", default=["ce"], help="agents also timed with --compile")
     b.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     b.add_argument("--out", default="runs/bench", help="where bench.csv / bench.json go")
     b.add_argument("--markdown", default=None, help="also write the table as Markdown (docs/performance.md)")

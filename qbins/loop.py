@@ -162,10 +162,11 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     bar.close()
     train_time += time.perf_counter() - ep_start if ep_len else 0.0
     t_end = time.perf_counter()
-    wall_train = t_end - t_train_start - eval_time
+    compile_time = agent.compiled.compile_time_s if getattr(agent, "compiled", None) is not None else 0.0
+    wall_train = t_end - t_train_start - eval_time - compile_time
     learn_steps = cfg.steps - min(cfg.warmup_steps, cfg.steps)
     if learn_steps > 0 and cfg.warmup_steps > 0:
-        learn_time = t_end - t_learn_start - (eval_time - eval_at_learn_start)
+        learn_time = t_end - t_learn_start - (eval_time - eval_at_learn_start) - compile_time
     else:
         learn_time = wall_train
 
@@ -206,6 +207,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         "eval_episodes": int(test.size),
         "train_time_per_episode_s": float(ep_times.mean()) if len(ep_times) else float("nan"),
         "update_steps": agent.n_updates,
+        "compile_time_s": compile_time,
         **quality,
         "torch_version": torch.__version__,
     }

@@ -156,12 +156,26 @@ def test_html_renders_in_headless_chromium_with_every_image(tmp_path):
     fabricate(tmp_path / "s", ["ce", "sac"])
     make_report(tmp_path / "s", tmp_path / "r")
     html = tmp_path / "r" / "report.html"
-    js = ("<script>window.onload=()=>{const i=[...document.images];document.title="
-          "i.length+':'+i.filter(x=>x.complete&&x.naturalWidth>0).length}</script>")
+    js = (
+        "<script>window.onload=()=>{const i=[...document.images];document.title="
+        "i.length+':'+i.filter(x=>x.complete&&x.naturalWidth>0).length}</script>"
+    )
     probe = tmp_path / "probe.html"
     probe.write_text(html.read_text().replace("</body>", js + "</body>"))
-    p = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                        f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", f"file://{probe}"],
-                       capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [
+            "chromium",
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--dump-dom",
+            f"file://{probe}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     title = p.stdout.split("<title>")[1].split("</title>")[0]
     assert title == "5:5", title  # every embedded figure decoded and shown

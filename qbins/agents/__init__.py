@@ -67,4 +67,9 @@ def get_agent_spec(name: str) -> AgentSpec:
 
 def build_agent(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
     """Build the agent named by ``cfg.agent`` for the given observation/action sizes."""
-    return get_agent_spec(cfg.agent).build(cfg, obs_dim, act_dim).to(cfg.device)
+    agent = get_agent_spec(cfg.agent).build(cfg, obs_dim, act_dim).to(cfg.device)
+    if cfg.compile:
+        if not isinstance(agent, DeterministicAgent):
+            raise QbinsError(f"compile=True is available for ce, kl, td3, ctd4; not for {cfg.agent!r}")
+        agent.enable_compile()
+    return agent

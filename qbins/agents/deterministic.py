@@ -45,6 +45,13 @@ class DeterministicAgent(Agent):
         self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
         self.register_buffer("ou_state", torch.zeros(act_dim))
+        self.compiled = None  # set by enable_compile()
+
+    def enable_compile(self, compile: bool = True) -> None:
+        """Run ``update`` as one compiled pure function (``qbins.agents.compiled``)."""
+        from qbins.agents.compiled import CompiledUpdate
+
+        self.compiled = CompiledUpdate(self, compile=compile)
 
     def reset_noise(self) -> None:
         self.ou_state.zero_()
@@ -61,16 +68,23 @@ class DeterministicAgent(Agent):
             noise = sigma * torch.randn_like(a)
         return (a + noise).clamp(-1.0, 1.0)
 
-    def critic_loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+    def _noise(self, batch: Batch) -> Tensor:
+        """Standard normal draws for target policy smoothing (zeros when it is off)."""
+        return torch.randn_like(batch.act) if self.cfg.target_noise > 0 else torch.zeros_like(batch.act)
+
+    def _target(self, batch: Batch, noise: Tensor):
+        """TD target of the target networks at (s', a'), a' = pi_target(s') + clip(sigma noise, -c, c)."""
         cfg = self.cfg
+        next_act = self.actor_target(batch.next_obs)
+        if cfg.target_noise > 0:
+            next_act = (next_act + (noise * cfg.target_noise).clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(-1.0, 1.0)
+        return self.critic_target.target(
+            batch.next_obs, next_act, batch.reward, batch.terminated, cfg.gamma, lower_bound_tensor(cfg, batch)
+        )
+
+    def critic_loss(self, batch: Batch, noise: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         with torch.no_grad():
-            next_act = self.actor_target(batch.next_obs)
-            if cfg.target_noise > 0:
-                noise = (torch.randn_like(next_act) * cfg.target_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
-                next_act = (next_act + noise).clamp(-1.0, 1.0)
-            target = self.critic_target.target(
-                batch.next_obs, next_act, batch.reward, batch.terminated, cfg.gamma, lower_bound_tensor(cfg, batch)
-            )
+            target = self._target(batch, self._noise(batch) if noise is None else noise)
         return self.critic.loss(batch.obs, batch.act, target)
 
     def actor_loss(self, obs: Tensor) -> Tensor:
@@ -83,12 +97,16 @@ class DeterministicAgent(Agent):
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         self.n_updates += 1
-        loss, metrics = self.critic_loss(batch)
+        noise = self._noise(batch)
+        do_actor = self.n_updates % self.cfg.policy_delay == 0
+        if self.compiled is not None:
+            return self.compiled(batch, noise, do_actor)
+        loss, metrics = self.critic_loss(batch, noise)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
         metrics["critic_loss"] = loss.detach()
-        if self.n_updates % self.cfg.policy_delay == 0:
+        if do_actor:
             actor_loss = self.actor_loss(batch.obs)
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()

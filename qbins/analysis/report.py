@@ -8,8 +8,8 @@ report.md, a self-contained report.html (figures embedded), figures/ (PNG and SV
 from __future__ import annotations
 
 import base64
-import os
 import html
+import os
 import platform
 import sys
 from dataclasses import dataclass

@@ -1,0 +1,60 @@
+"""The compiled (pure-function) update gives the eager update's parameters on the same batches."""
+
+import pytest
+import torch
+
+import qbins
+from qbins.agents import build_agent
+from tests.test_agents import batch
+
+
+def pair(name, compile):
+    torch.manual_seed(0)
+    cfg = qbins.make_config(name, "Pendulum-v1", hidden=(32, 32))
+    eager, fn = build_agent(cfg, 3, 1), build_agent(cfg, 3, 1)
+    fn.load_state_dict(eager.state_dict())
+    fn.enable_compile(compile=compile)
+    return eager, fn
+
+
+def run(agent, n=4):
+    torch.manual_seed(123)
+    return [agent.update(batch(seed=i)) for i in range(n)]
+
+
+def assert_same(eager, fn, m_eager, m_fn, atol):
+    for (n, p), q in zip(eager.named_parameters(), fn.parameters()):
+        assert torch.allclose(p, q, atol=atol, rtol=1e-4), n
+    for a, b in zip(m_eager, m_fn):
+        assert set(a) == set(b)
+        for k in a:
+            assert torch.allclose(a[k], b[k], atol=atol, rtol=1e-4), k
+    for pe, pf in zip(eager.critic_opt.state.values(), fn.critic_opt.state.values()):
+        assert torch.allclose(pe["exp_avg_sq"], pf["exp_avg_sq"], atol=1e-8) and pe["step"] == pf["step"]
+
+
+@pytest.mark.parametrize("name", ["ce", "kl", "td3", "ctd4"])
+def test_functional_update_matches_eager(name):
+    eager, fn = pair(name, compile=False)
+    assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["ce", "td3"])
+def test_compiled_update_matches_eager(name):
+    eager, fn = pair(name, compile=True)
+    assert_same(eager, fn, run(eager), run(fn), atol=1e-5)
+    assert fn.compiled.compile_time_s > 0
+
+
+def test_compiled_checkpoint_resumes_eagerly(tmp_path):
+    eager, fn = pair("ce", compile=False)
+    run(fn, 2)
+    other = build_agent(fn.cfg, 3, 1)
+    other.load_state_dict(fn.state_dict())
+    other.load_extra_state(fn.extra_state())
+    assert other.critic_opt.state_dict()["state"][0]["step"] == 2
+
+
+def test_compile_rejected_for_sac():
+    with pytest.raises(qbins.QbinsError, match="compile=True is available for ce, kl, td3, ctd4"):
+        build_agent(qbins.make_config("sac", "Pendulum-v1", compile=True), 3, 1)
