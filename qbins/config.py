@@ -38,7 +38,7 @@ class Config:
     test_episodes: int = _f(100, "episodes of the final deterministic test (0: skip)")
     q_episodes: int = _f(10, "episodes whose first-half states measure Q-value accuracy at the end (0: skip)")
     device: str = _f("cpu", "torch device: cpu, cuda, cuda:0, ...")
-    compile: bool = _f(False, "run the update as one torch.compile'd function (ce, kl, td3, ctd4)")
+    compile: bool = _f(False, "run the whole update as one torch.compile'd pure function")
     threads: int = _f(0, "torch intra-op threads (0: torch's default; 1 per process when several run)")
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
     actor_lr: float = _f(3e-4, "actor Adam learning rate (Table 2)")

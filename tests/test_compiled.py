@@ -29,17 +29,17 @@ def assert_same(eager, fn, m_eager, m_fn, atol):
         assert set(a) == set(b)
         for k in a:
             assert torch.allclose(a[k], b[k], atol=atol, rtol=1e-4), k
-    for pe, pf in zip(eager.critic_opt.state.values(), fn.critic_opt.state.values()):
+    for pe, pf in zip(list(eager.critic_opt.state.values()), list(fn.critic_opt.state.values())):
         assert torch.allclose(pe["exp_avg_sq"], pf["exp_avg_sq"], atol=1e-8) and pe["step"] == pf["step"]
 
 
-@pytest.mark.parametrize("name", ["ce", "kl", "td3", "ctd4"])
+@pytest.mark.parametrize("name", ["ce", "kl", "td3", "ctd4", "sac"])
 def test_functional_update_matches_eager(name):
     eager, fn = pair(name, compile=False)
     assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["ce", "td3"])
+@pytest.mark.parametrize("name", ["ce", "td3", "sac"])
 def test_compiled_update_matches_eager(name):
     eager, fn = pair(name, compile=True)
     assert_same(eager, fn, run(eager), run(fn), atol=1e-5)
@@ -53,8 +53,3 @@ def test_compiled_checkpoint_resumes_eagerly(tmp_path):
     other.load_state_dict(fn.state_dict())
     other.load_extra_state(fn.extra_state())
     assert other.critic_opt.state_dict()["state"][0]["step"] == 2
-
-
-def test_compile_rejected_for_sac():
-    with pytest.raises(qbins.QbinsError, match="compile=True is available for ce, kl, td3, ctd4"):
-        build_agent(qbins.make_config("sac", "Pendulum-v1", compile=True), 3, 1)

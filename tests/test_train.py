@@ -12,9 +12,10 @@ from qbins.envs import PAPER_TASKS
 SMOKE = dict(steps=300, warmup_steps=100, batch_size=32, eval_every=0, test_episodes=1, buffer_size=1000)
 
 
+@pytest.mark.parametrize("agent", ["ce", "kl", "sac", "td3", "ctd4"])
 @pytest.mark.parametrize("env", PAPER_TASKS)
-def test_smoke_train_each_task(env, tmp_path):
-    run = qbins.train("ce", env, out=tmp_path / "r", **SMOKE)
+def test_smoke_train_each_task(env, agent, tmp_path):
+    run = qbins.train(agent, env, out=tmp_path / "r", **SMOKE)
     s = run.summary
     assert s["env"] == env and s["total_steps"] == 300 and np.isfinite(s["eval_return_mean"])
     m = pd.read_csv(tmp_path / "r" / "metrics.csv")

@@ -69,7 +69,5 @@ def build_agent(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
     """Build the agent named by ``cfg.agent`` for the given observation/action sizes."""
     agent = get_agent_spec(cfg.agent).build(cfg, obs_dim, act_dim).to(cfg.device)
     if cfg.compile:
-        if not isinstance(agent, DeterministicAgent):
-            raise QbinsError(f"compile=True is available for ce, kl, td3, ctd4; not for {cfg.agent!r}")
         agent.enable_compile()
     return agent

@@ -1,11 +1,12 @@
-"""The deterministic-actor update (ce, kl, td3, ctd4) as one pure function under ``torch.compile``.
+"""Agent updates as one pure function under ``torch.compile`` (deterministic agents and SAC).
 
 Module-level compilation gains nothing here: ``zero_grad``, ``backward`` and ``optimizer.step``
-break the graph. So the whole update — target, critic gradient (``torch.func.grad``), Adam,
-actor gradient through a frozen critic, Polyak averaging — is one function compiled with
+break the graph. So the whole update — targets, gradients (``torch.func.grad``), Adam, the
+actor's gradient through a frozen critic, Polyak averaging — is one function compiled with
 ``fullgraph=True``. It reads and writes the same tensors as the eager path: module parameters
 and ``torch.optim.Adam``'s own state (``exp_avg``, ``exp_avg_sq``, ``step``), so checkpoints and
-the eager update stay interchangeable. Adam is written out exactly as PyTorch's:
+the eager update stay interchangeable. Random draws are made outside and passed in, so both
+paths consume the RNG alike. Adam is written out exactly as PyTorch's:
 p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps).
 """
 
@@ -43,7 +44,8 @@ def _adam_state(opt: torch.optim.Optimizer, params: list[Tensor]) -> list[tuple[
     return [(opt.state[p]["exp_avg"], opt.state[p]["exp_avg_sq"], opt.state[p]["step"]) for p in params]
 
 
-def _adam(params, grads, state, lr: float, b1: float, b2: float, eps: float) -> None:
+def _adam(params, grads, state, opt: torch.optim.Optimizer) -> None:
+    lr, (b1, b2), eps = opt.defaults["lr"], opt.defaults["betas"], opt.defaults["eps"]
     for p, g, (m, v, step) in zip(params, grads, state):
         step.add_(1.0)
         m.lerp_(g, 1.0 - b1)
@@ -53,89 +55,153 @@ def _adam(params, grads, state, lr: float, b1: float, b2: float, eps: float) -> 
         p.sub_(lr / bc1 * m / (v.sqrt() / bc2.sqrt() + eps))
 
 
-class CompiledUpdate:
-    """``agent.update`` for a ``DeterministicAgent``, compiled; compile time kept apart."""
+class _Net:
+    """A module's parameters as a name -> tensor dict (prefixed for a ``_Method`` wrapper), plus Adam state."""
+
+    def __init__(self, module: nn.Module, opt: torch.optim.Optimizer | None, prefix: str = "m."):
+        self.module, self.opt, self.prefix = module, opt, prefix
+        self.names = [n for n, _ in module.named_parameters()]
+        self.params = [p for _, p in module.named_parameters()]
+        self.buffers = {f"{prefix}{k}": v for k, v in module.named_buffers()}
+        self.state = _adam_state(opt, self.params) if opt is not None else None
+
+    def live(self) -> dict[str, Tensor]:
+        return dict(zip(self.names, self.params))
+
+    def frozen(self) -> dict[str, Tensor]:
+        """Detached parameters and buffers, keyed for a ``_Method`` call: no gradient reaches them."""
+        return {**{f"{self.prefix}{n}": p.detach() for n, p in zip(self.names, self.params)}, **self.buffers}
+
+    def keyed(self, params: dict[str, Tensor]) -> dict[str, Tensor]:
+        return {**{f"{self.prefix}{k}": v for k, v in params.items()}, **self.buffers}
+
+    def step(self, grads: dict[str, Tensor]) -> None:
+        _adam(self.params, [grads[n] for n in self.names], self.state, self.opt)
+
+
+def _polyak(pairs, tau: float) -> None:
+    for online, target in pairs:
+        for p, tp in zip(online.parameters(), target.parameters()):
+            tp.lerp_(p, tau)
+
+
+class _Compiled:
+    """Holds the compiled function; compile time is measured apart; falls back when no compiler works."""
+
+    def __init__(self, compile: bool):
+        self.fn = torch.compile(self._step, fullgraph=True, dynamic=False) if compile else self._step
+        self.compile_time_s = 0.0
+        self._seen: set = set()
+
+    def _step(self, *args):
+        raise NotImplementedError
+
+    def _call(self, key, *args) -> dict[str, Tensor]:
+        first = key not in self._seen
+        t0 = time.perf_counter()
+        try:
+            out = self.fn(*args)
+        except Exception as e:  # no working compiler here: same maths, uncompiled
+            if self.fn == self._step:
+                raise
+            warnings.warn(
+                f"torch.compile is unavailable ({type(e).__name__}: {e}); running the update eagerly", stacklevel=3
+            )
+            self.fn = self._step
+            out = self.fn(*args)
+        if first:
+            self._seen.add(key)
+            self.compile_time_s += time.perf_counter() - t0
+        return out
+
+
+class CompiledUpdate(_Compiled):
+    """``update`` of a ``DeterministicAgent`` (ce, kl, td3, ctd4)."""
 
     def __init__(self, agent, compile: bool = True):
         self.agent = agent
-        self.critic_names = [n for n, _ in agent.critic.named_parameters()]
-        self.actor_names = [n for n, _ in agent.actor.named_parameters()]
-        self.critic_params = [p for _, p in agent.critic.named_parameters()]
-        self.actor_params = [p for _, p in agent.actor.named_parameters()]
-        self.critic_buffers = dict(agent.critic.named_buffers())
-        self.critic_state = _adam_state(agent.critic_opt, self.critic_params)
-        self.actor_state = _adam_state(agent.actor_opt, self.actor_params)
-        self._loss = _Method(agent.critic, "loss")
-        self._q = _Method(agent.critic, "q_value")
-        self._actor = agent.actor
-        self.fn = torch.compile(self._step, fullgraph=True, dynamic=False) if compile else self._step
-        self.compile_time_s = 0.0
-        self._compiled: set[bool] = set()
+        self.critic = _Net(agent.critic, agent.critic_opt)
+        self.actor = _Net(agent.actor, agent.actor_opt, prefix="")
+        self._loss, self._q = _Method(agent.critic, "loss"), _Method(agent.critic, "q_value")
+        super().__init__(compile)
 
-    def _critic_objective(self, params: dict, buffers: dict, obs, act, target):
-        loss, metrics = functional_call(
-            self._loss, {**{f"m.{k}": v for k, v in params.items()}, **buffers}, (obs, act, target)
-        )
+    def _critic_objective(self, params, obs, act, target):
+        loss, metrics = functional_call(self._loss, self.critic.keyed(params), (obs, act, target))
         return loss, (loss.detach(), metrics)
 
-    def _actor_objective(self, params: dict, critic: dict, obs):
-        act = functional_call(self._actor, params, (obs,))
-        loss = -functional_call(self._q, critic, (obs, act)).mean()
+    def _actor_objective(self, params, frozen_critic, obs):
+        act = functional_call(self.agent.actor, params, (obs,))
+        loss = -functional_call(self._q, frozen_critic, (obs, act)).mean()
         return loss, loss.detach()
 
     def _step(self, obs, act, reward, next_obs, terminated, rtg, noise, do_actor: bool):
-        a, cfg = self.agent, self.agent.cfg
-        batch = Batch(obs, act, reward, next_obs, terminated, rtg)
+        a = self.agent
         with torch.no_grad():
-            target = a._target(batch, noise)
-        buffers = {f"m.{k}": v for k, v in self.critic_buffers.items()}
-        critic = dict(zip(self.critic_names, self.critic_params))
-        grads, (loss, metrics) = grad(self._critic_objective, has_aux=True)(critic, buffers, obs, act, target)
-        opt = a.critic_opt.defaults
+            target = a._target(Batch(obs, act, reward, next_obs, terminated, rtg), noise)
+        grads, (loss, metrics) = grad(self._critic_objective, has_aux=True)(self.critic.live(), obs, act, target)
         with torch.no_grad():
-            _adam(
-                self.critic_params,
-                [grads[n] for n in self.critic_names],
-                self.critic_state,
-                opt["lr"],
-                *opt["betas"],
-                opt["eps"],
-            )
+            self.critic.step(grads)
         metrics = {**metrics, "critic_loss": loss}
         if do_actor:
-            frozen = {**{f"m.{n}": p.detach() for n, p in zip(self.critic_names, self.critic_params)}, **buffers}
-            actor = dict(zip(self.actor_names, self.actor_params))
-            agrads, actor_loss = grad(self._actor_objective, has_aux=True)(actor, frozen, obs)
-            aopt = a.actor_opt.defaults
+            agrads, actor_loss = grad(self._actor_objective, has_aux=True)(self.actor.live(), self.critic.frozen(), obs)
             with torch.no_grad():
-                _adam(
-                    self.actor_params,
-                    [agrads[n] for n in self.actor_names],
-                    self.actor_state,
-                    aopt["lr"],
-                    *aopt["betas"],
-                    aopt["eps"],
-                )
-                for online, target_net in ((a.critic, a.critic_target), (a.actor, a.actor_target)):
-                    for p, tp in zip(online.parameters(), target_net.parameters()):
-                        tp.lerp_(p, cfg.tau)
+                self.actor.step(agrads)
+                _polyak([(a.critic, a.critic_target), (a.actor, a.actor_target)], a.cfg.tau)
             metrics["actor_loss"] = actor_loss
         return metrics
 
     def __call__(self, batch: Batch, noise: Tensor, do_actor: bool) -> dict[str, Tensor]:
-        first = do_actor not in self._compiled
-        t0 = time.perf_counter()
-        try:
-            out = self.fn(*batch, noise, do_actor)
-        except Exception as e:  # no working compiler here: same maths, uncompiled
-            if self.fn is self._step:
-                raise
-            warnings.warn(
-                f"torch.compile is unavailable ({type(e).__name__}: {e}); running the update eagerly", stacklevel=2
-            )
-            self.fn = self._step
-            out = self.fn(*batch, noise, do_actor)
-        if first:
-            self._compiled.add(do_actor)
-            self.compile_time_s += time.perf_counter() - t0
-        return out
+        return self._call(do_actor, *batch, noise, do_actor)
+
+
+class CompiledSACUpdate(_Compiled):
+    """``update`` of a ``SACAgent``, in SB3's order: temperature, critics, actor, Polyak."""
+
+    def __init__(self, agent, compile: bool = True):
+        self.agent = agent
+        self.critic = _Net(agent.critic, agent.critic_opt)
+        self.actor = _Net(agent.actor, agent.actor_opt)
+        self.alpha_state = _adam_state(agent.alpha_opt, [agent.log_alpha])
+        self._loss, self._q = _Method(agent.critic, "loss"), _Method(agent.critic, "q_value")
+        self._sample = _Method(agent.actor, "sample")
+        super().__init__(compile)
+
+    def _critic_objective(self, params, obs, act, target):
+        loss, metrics = functional_call(self._loss, self.critic.keyed(params), (obs, act, target))
+        return loss, (loss.detach(), metrics)
+
+    def _actor_objective(self, params, frozen_critic, obs, eps, alpha):
+        act, log_prob = functional_call(self._sample, self.actor.keyed(params), (obs, eps))
+        loss = (alpha * log_prob - functional_call(self._q, frozen_critic, (obs, act))).mean()
+        return loss, (loss.detach(), log_prob.detach())
+
+    def _step(self, obs, act, reward, next_obs, terminated, rtg, eps_pi, eps_next):
+        a = self.agent
+        batch = Batch(obs, act, reward, next_obs, terminated, rtg)
+        with torch.no_grad():
+            log_prob = a.actor.sample(obs, eps_pi)[1]
+            alpha_grad = -(log_prob + a.target_entropy).mean()  # d/d log_alpha of the temperature loss
+            alpha_loss = -(a.log_alpha * (log_prob + a.target_entropy)).mean()
+            _adam([a.log_alpha], [alpha_grad], self.alpha_state, a.alpha_opt)
+            alpha = a.log_alpha.exp()
+            target = a._target(batch, alpha, eps_next)
+        grads, (loss, metrics) = grad(self._critic_objective, has_aux=True)(self.critic.live(), obs, act, target)
+        with torch.no_grad():
+            self.critic.step(grads)
+        agrads, (actor_loss, _) = grad(self._actor_objective, has_aux=True)(
+            self.actor.live(), self.critic.frozen(), obs, eps_pi, alpha
+        )
+        with torch.no_grad():
+            self.actor.step(agrads)
+            _polyak([(a.critic, a.critic_target)], a.cfg.tau)
+        return {
+            **metrics,
+            "critic_loss": loss,
+            "actor_loss": actor_loss,
+            "alpha": alpha,
+            "alpha_loss": alpha_loss,
+            "entropy": -log_prob.mean(),
+        }
+
+    def __call__(self, batch: Batch, eps_pi: Tensor, eps_next: Tensor) -> dict[str, Tensor]:
+        return self._call(True, *batch, eps_pi, eps_next)

@@ -31,6 +31,7 @@ class SACAgent(Agent):
         self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
         self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
+        self.compiled = None  # set by enable_compile()
 
     @torch.no_grad()
     def explore(self, obs: Tensor) -> Tensor:
@@ -39,18 +40,22 @@ class SACAgent(Agent):
     def alpha_loss(self, log_prob: Tensor) -> Tensor:
         return -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
 
-    def critic_loss(self, batch: Batch, alpha: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def _target(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None) -> Tensor:
+        next_act, next_log_prob = self.actor.sample(batch.next_obs, eps_next)
+        bound = lower_bound_tensor(self.cfg, batch)
+        return self.critic_target.target(
+            batch.next_obs,
+            next_act,
+            batch.reward,
+            batch.terminated,
+            self.cfg.gamma,
+            bound,
+            next_bonus=-alpha * next_log_prob,
+        )
+
+    def critic_loss(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None):
         with torch.no_grad():
-            next_act, next_log_prob = self.actor.sample(batch.next_obs)
-            target = self.critic_target.target(
-                batch.next_obs,
-                next_act,
-                batch.reward,
-                batch.terminated,
-                self.cfg.gamma,
-                lower_bound_tensor(self.cfg, batch),
-                next_bonus=-alpha * next_log_prob,
-            )
+            target = self._target(batch, alpha, eps_next)
         return self.critic.loss(batch.obs, batch.act, target)
 
     def actor_loss(self, obs: Tensor, act: Tensor, log_prob: Tensor, alpha: Tensor) -> Tensor:
@@ -61,16 +66,25 @@ class SACAgent(Agent):
         finally:
             self.critic.requires_grad_(True)
 
+    def enable_compile(self, compile: bool = True) -> None:
+        """Run ``update`` as one compiled pure function (``qbins.agents.compiled``)."""
+        from qbins.agents.compiled import CompiledSACUpdate
+
+        self.compiled = CompiledSACUpdate(self, compile=compile)
+
     def update(self, batch: Batch) -> dict[str, Tensor]:
         self.n_updates += 1
-        act, log_prob = self.actor.sample(batch.obs)
+        eps_pi, eps_next = torch.randn_like(batch.act), torch.randn_like(batch.act)
+        if self.compiled is not None:
+            return self.compiled(batch, eps_pi, eps_next)
+        act, log_prob = self.actor.sample(batch.obs, eps_pi)
         alpha_loss = self.alpha_loss(log_prob)
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.alpha_opt.step()
         alpha = self.log_alpha.detach().exp()
 
-        loss, metrics = self.critic_loss(batch, alpha)
+        loss, metrics = self.critic_loss(batch, alpha, eps_next)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()

@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from scipy import stats  # noqa: E402
 
+DASHED = ("kl",)  # kl trains exactly like ce: dashed so both stay visible
 BASE_COLOURS = {"ce": "#1f77b4", "kl": "#17becf", "sac": "#d62728", "td3": "#ff7f0e", "ctd4": "#2ca02c"}
 LOG_TASKS = ("LunarLanderContinuous-v3", "BipedalWalker-v3")  # the paper plots their losses on a log scale
 FORMATS = ("png", "svg")
@@ -86,7 +87,7 @@ def task_figures(
             if d.empty:
                 continue
             c = _mean_ci(d, "episode")
-            ax.plot(c.index, c["mean"], color=palette[lab], label=lab, lw=1.2)
+            ax.plot(c.index, c["mean"], color=palette[lab], label=lab, lw=1.2, ls="--" if lab in DASHED else "-")
         ax.set_xlabel("training episode")
         ax.set_title(f"{name.replace('_', ' ')} (mean over seeds)")
         if env in LOG_TASKS:
@@ -101,7 +102,7 @@ def task_figures(
         if d.empty:
             continue
         c = _mean_ci(d, "step")
-        ax.plot(c.index, c["mean"], color=palette[lab], label=lab)
+        ax.plot(c.index, c["mean"], color=palette[lab], label=lab, ls="--" if lab in DASHED else "-")
         ax.fill_between(c.index, c["lo"], c["hi"], color=palette[lab], alpha=0.2)
     ax.set(xlabel="environment steps", ylabel="evaluation return", title=f"{env}: learning curves (mean, 95% CI)")
     _legend(ax)

@@ -146,9 +146,12 @@ def _local(todo: list[RunSpec], out: Path, workers: int):
                 running[pool.submit(run_one, spec, str(out))] = spec
             yield None, None, list(running.values())
             done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for fut in done:
-                spec = running.pop(fut)
-                yield spec, fut.result(), list(running.values())
+            finished = [(running.pop(fut), fut.result()) for fut in done]
+            while queue and len(running) < workers:  # top up first, so the display shows what runs now
+                spec = queue.pop(0)
+                running[pool.submit(run_one, spec, str(out))] = spec
+            for spec, result in finished:
+                yield spec, result, list(running.values())
 
 
 def _ray(todo: list[RunSpec], out: Path, workers: int, address: str | None):
