@@ -21,7 +21,7 @@ class DeterministicActor(nn.Module):
         self.net = mlp(obs_dim, act_dim, hidden)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return torch.tanh(self.net(obs))
+        return torch.tanh(self.net(obs).float())
 
 
 class SquashedGaussianActor(nn.Module):
@@ -39,13 +39,13 @@ class SquashedGaussianActor(nn.Module):
 
     def forward(self, obs: Tensor) -> Tensor:
         """Deterministic action tanh(mu(s))."""
-        return torch.tanh(self.mu(self.trunk(obs)))
+        return torch.tanh(self.mu(self.trunk(obs)).float())
 
     def sample(self, obs: Tensor, eps: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Reparameterised sample u = mu + sigma eps and its log-probability: (B, A), (B,)."""
         h = self.trunk(obs)
-        mu = self.mu(h)
-        log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        mu = self.mu(h).float()
+        log_std = self.log_std(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
         u = mu + log_std.exp() * (torch.randn_like(mu) if eps is None else eps)
         log_prob = (-0.5 * ((u - mu) / log_std.exp()).square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)

@@ -36,12 +36,12 @@ def matmul_gflops(n: int = 1024, repeats: int = 20) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
-def _filled_agent(agent_name: str, batch: int):
+def _filled_agent(agent_name: str, batch: int, **overrides):
     import qbins
     from qbins.agents import build_agent
     from qbins.buffer import ReplayBuffer
 
-    cfg = qbins.make_config(agent_name, ENV, batch_size=batch)
+    cfg = qbins.make_config(agent_name, ENV, batch_size=batch, **overrides)
     agent = build_agent(cfg, 3, 1)
     buf = ReplayBuffer(5000, 3, 1, cfg.gamma)
     for _ in range(5000):
@@ -49,10 +49,8 @@ def _filled_agent(agent_name: str, batch: int):
     return agent, buf
 
 
-def update_rate(agent_name: str, updates: int, batch: int = 256, compile: bool = False) -> float:
-    agent, buf = _filled_agent(agent_name, batch)
-    if compile:
-        agent.enable_compile()
+def update_rate(agent_name: str, updates: int, batch: int = 256, **overrides) -> float:
+    agent, buf = _filled_agent(agent_name, batch, **overrides)
     g = torch.Generator().manual_seed(0)
     for _ in range(20):
         agent.update(buf.sample(batch, g))
@@ -74,7 +72,21 @@ def update_flops(agent_name: str, batch: int = 256) -> float:
     return fc.get_total_flops() / delay
 
 
-def qbins_env_rate(agent_name: str, warmup: int, steps: int, compile: bool = False) -> float:
+def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
+    """'ce+compile+bf16' -> ('ce', {'compile': True, 'precision': 'bf16'})."""
+    from qbins.agents import get_agent_spec
+    from qbins.errors import QbinsError
+
+    agent, *flags = text.split("+")
+    get_agent_spec(agent)
+    known = {"compile": ("compile", True), "bf16": ("precision", "bf16")}
+    for f in flags:
+        if f not in known:
+            raise QbinsError(f"bench variant {text!r}: unknown flag {f!r}; allowed {', '.join(known)}")
+    return agent, dict(known[f] for f in flags)
+
+
+def qbins_env_rate(agent_name: str, warmup: int, steps: int, **overrides) -> float:
     import qbins
 
     run = qbins.train(
@@ -85,7 +97,7 @@ def qbins_env_rate(agent_name: str, warmup: int, steps: int, compile: bool = Fal
         eval_every=0,
         test_episodes=0,
         q_episodes=0,
-        compile=compile,
+        **overrides,
     )
     return run.summary["learn_steps_per_s"]  # compile time excluded (reported by the run)
 
@@ -123,6 +135,7 @@ def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
 
 
 def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
+    """sbx (JAX): the first gradient steps are JIT-compiled outside the timed part."""
     try:
         import sbx
     except ImportError:
@@ -137,35 +150,38 @@ def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
         seed=1,
         verbose=0,
     )
+    model.learn(warmup + 50)
     t0 = time.perf_counter()
-    model.learn(warmup)
-    t1 = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
-    return steps / (time.perf_counter() - t1) if t1 > t0 else None
+    return steps / (time.perf_counter() - t0)
+
+
+DEFAULT_VARIANTS = ("ce", "kl", "sac", "td3", "ctd4", "ce+compile", "sac+compile", "ce+compile+bf16")
 
 
 def run_bench(
-    agents=("ce", "sac", "td3", "ctd4"),
+    agents=DEFAULT_VARIANTS,
     steps: int = 2000,
     warmup: int = 1000,
     repeats: int = 3,
     updates: int = 300,
     threads: int = 0,
     out: str | Path | None = None,
-    compiled=("ce",),
 ) -> pd.DataFrame:
-    """Time every contender ``repeats`` times; returns (and writes) the table."""
+    """Time every contender ``repeats`` times; returns (and writes) the table.
+
+    ``agents``: qbins variants, an agent name with optional ``+compile`` / ``+bf16`` flags."""
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     peak = matmul_gflops()
     rows: list[dict[str, Any]] = []
-    contenders = [(f"qbins {a}", lambda a=a: qbins_env_rate(a, warmup, steps), (a, False)) for a in agents]
-    contenders += [
-        (f"qbins {a} --compile", lambda a=a: qbins_env_rate(a, warmup, steps, True), (a, True)) for a in compiled
+    variants = [(v, *parse_variant(v)) for v in agents]
+    contenders = [
+        (f"qbins {v}", lambda a=a, o=o: qbins_env_rate(a, warmup, steps, **o), (a, o)) for v, a, o in variants
     ]
     contenders += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
-    contenders += [("sbx SAC", lambda: sbx_env_rate("SAC", warmup, steps), None)]
+    contenders += [(f"sbx {x}", lambda x=x: sbx_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
     for name, fn, agent in contenders:
         rates = []
         for _ in range(repeats):
@@ -185,7 +201,7 @@ def run_bench(
             "repeats": len(rates),
         }
         if agent is not None:
-            ups = [update_rate(agent[0], updates, compile=agent[1]) for _ in range(repeats)]
+            ups = [update_rate(agent[0], updates, **agent[1]) for _ in range(repeats)]
             flops = update_flops(agent[0])
             row.update(
                 updates_per_s=statistics.median(ups),

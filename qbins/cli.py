@@ -147,19 +147,18 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from qbins.bench import run_bench, to_markdown
+    from qbins.bench import DEFAULT_VARIANTS, run_bench, to_markdown
 
     for name in ("steps", "repeats", "warmup"):
         if getattr(args, name) <= 0:
             raise QbinsError(f"--{name} {getattr(args, name)} is invalid: must be a positive integer")
     table = run_bench(
-        args.agents,
+        args.agents or DEFAULT_VARIANTS,
         steps=args.steps,
         warmup=args.warmup,
         repeats=args.repeats,
         threads=args.threads,
         out=args.out,
-        compiled=args.compiled,
     )
     md = to_markdown(table, "qbins bench " + " ".join(sys.argv[2:]))
     print(md)
@@ -241,11 +240,15 @@ def build_parser() -> argparse.ArgumentParser:
     rr.set_defaults(func=_reproduce)
 
     b = sub.add_parser("bench", help="time qbins agents and SB3 / sbx peers side by side on this machine")
-    b.add_argument("--agents", nargs="+", default=["ce", "sac", "td3", "ctd4"])
+    b.add_argument(
+        "--agents",
+        nargs="+",
+        default=None,
+        help="qbins variants: an agent with optional +compile / +bf16 (default: all, and compiled ce/sac)",
+    )
     b.add_argument("--steps", type=int, default=2000, help="timed env steps after the warm-up")
     b.add_argument("--warmup", type=int, default=1000)
     b.add_argument("--repeats", type=int, default=3)
-    b.add_argument("--compiled", nargs="*", default=["ce"], help="agents also timed with --compile")
     b.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     b.add_argument("--out", default="runs/bench", help="where bench.csv / bench.json go")
     b.add_argument("--markdown", default=None, help="also write the table as Markdown (docs/performance.md)")

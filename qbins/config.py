@@ -18,6 +18,7 @@ from qbins.errors import QbinsError
 LowerBound = Literal["none", "vmin", "episodic"]
 Exploration = Literal["gaussian", "ou"]
 Fusion = Literal["interpolated", "kalman"]
+Precision = Literal["fp32", "bf16"]
 
 
 def _f(default: Any, help: str) -> Any:
@@ -38,6 +39,7 @@ class Config:
     test_episodes: int = _f(100, "episodes of the final deterministic test (0: skip)")
     q_episodes: int = _f(10, "episodes whose first-half states measure Q-value accuracy at the end (0: skip)")
     device: str = _f("cpu", "torch device: cpu, cuda, cuda:0, ...")
+    precision: Precision = _f("fp32", "matmul precision of the update: fp32, bf16 (autocast; experimental)")
     compile: bool = _f(False, "run the whole update as one torch.compile'd pure function")
     threads: int = _f(0, "torch intra-op threads (0: torch's default; 1 per process when several run)")
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")

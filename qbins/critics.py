@@ -36,7 +36,7 @@ class ScalarCritic(nn.Module):
         self.actor_reduce = actor_reduce
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
-        return self.net(torch.cat([obs, act], -1)).squeeze(-1)  # (E, B)
+        return self.net(torch.cat([obs, act], -1)).squeeze(-1).float()  # (E, B); float32 under bf16 autocast
 
     def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
         q = self(obs, act)
@@ -67,7 +67,7 @@ class CategoricalCritic(nn.Module):
         self.loss_fn = cat.cross_entropy if loss == "ce" else cat.kl_divergence
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
-        return self.net(torch.cat([obs, act], -1))[0]  # (B, K) logits
+        return self.net(torch.cat([obs, act], -1))[0].float()  # (B, K) logits, float32 under bf16 autocast
 
     def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
         return cat.expectation(self(obs, act), self.atoms)
@@ -102,7 +102,7 @@ class GaussianCritic(nn.Module):
         self.fusion = fusion
 
     def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
-        out = self.net(torch.cat([obs, act], -1)).squeeze(-1)  # (2N, B)
+        out = self.net(torch.cat([obs, act], -1)).squeeze(-1).float()  # (2N, B)
         return out[: self.n], F.softplus(out[self.n :]) + 1e-6  # (N, B), (N, B)
 
     def q_value(self, obs: Tensor, act: Tensor) -> Tensor:

@@ -53,3 +53,18 @@ def test_compiled_checkpoint_resumes_eagerly(tmp_path):
     other.load_state_dict(fn.state_dict())
     other.load_extra_state(fn.extra_state())
     assert other.critic_opt.state_dict()["state"][0]["step"] == 2
+
+
+@pytest.mark.parametrize("name", ["ce", "sac", "ctd4"])
+def test_bf16_autocast_update_keeps_float32_state(name):
+    torch.manual_seed(0)
+    a = build_agent(qbins.make_config(name, "Pendulum-v1", hidden=(32, 32), precision="bf16"), 3, 1)
+    b = batch()
+    m = a.update(b)
+    assert all(torch.isfinite(v) for v in m.values())
+    assert all(p.dtype == torch.float32 for p in a.parameters())
+    if name == "ce":
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            target = a.critic_target.target(b.next_obs, a.actor_target(b.next_obs), b.reward, b.terminated, 0.99)
+        assert target.dtype == torch.float32
+        assert torch.allclose(target.sum(-1), torch.ones(len(target)), atol=1e-5)  # mass still conserved

@@ -58,7 +58,14 @@ class Agent(nn.Module):
         raise NotImplementedError
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
-        """One gradient update; returns detached scalar tensors (no host sync)."""
+        """One gradient update; returns detached scalar tensors (no host sync).
+
+        With ``precision="bf16"`` the matmuls run under bfloat16 autocast (parameters, gradients
+        and Adam stay float32)."""
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16"):
+            return self._update(batch)
+
+    def _update(self, batch: Batch) -> dict[str, Tensor]:
         raise NotImplementedError
 
     @torch.no_grad()

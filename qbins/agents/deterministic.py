@@ -95,7 +95,7 @@ class DeterministicAgent(Agent):
         finally:
             self.critic.requires_grad_(True)
 
-    def update(self, batch: Batch) -> dict[str, Tensor]:
+    def _update(self, batch: Batch) -> dict[str, Tensor]:
         self.n_updates += 1
         noise = self._noise(batch)
         do_actor = self.n_updates % self.cfg.policy_delay == 0

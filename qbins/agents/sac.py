@@ -72,7 +72,7 @@ class SACAgent(Agent):
 
         self.compiled = CompiledSACUpdate(self, compile=compile)
 
-    def update(self, batch: Batch) -> dict[str, Tensor]:
+    def _update(self, batch: Batch) -> dict[str, Tensor]:
         self.n_updates += 1
         eps_pi, eps_next = torch.randn_like(batch.act), torch.randn_like(batch.act)
         if self.compiled is not None:
