@@ -76,6 +76,11 @@ class _Progress:
             self.bar.close()
 
 
+def _compile_time(agent) -> float:
+    compiled = getattr(agent, "compiled", None)
+    return compiled.compile_time_s if compiled is not None else 0.0
+
+
 def _tb_writer(out: Path | None):
     if out is None:
         return None
@@ -118,7 +123,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     ep, ep_return, ep_len, last_return = 0, 0.0, 0, None
     sums: dict[str, torch.Tensor] = {}
     counts: dict[str, int] = defaultdict(int)
-    train_time, ep_start = 0.0, time.perf_counter()
+    train_time, ep_start, compile_at_ep_start = 0.0, time.perf_counter(), 0.0
     t_train_start = time.perf_counter()
     eval_time = 0.0
     for step in range(1, cfg.steps + 1):
@@ -139,7 +144,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
                 counts[k] += 1
         if terminated or truncated:
             now = time.perf_counter()
-            ep_time = now - ep_start
+            ep_time = now - ep_start - (_compile_time(agent) - compile_at_ep_start)  # compilation is reported apart
             train_time += ep_time
             ep += 1
             metrics = {"return": ep_return, "length": ep_len, "episode_time_s": ep_time, "train_time_s": train_time}
@@ -151,7 +156,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
             obs, _ = env.reset()
             agent.reset_noise()
             ep_return, ep_len = 0.0, 0
-            ep_start = time.perf_counter()
+            ep_start, compile_at_ep_start = time.perf_counter(), _compile_time(agent)
         if cfg.eval_every and step % cfg.eval_every == 0:
             t0 = time.perf_counter()
             r = run_episodes(agent, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET + step)
@@ -162,7 +167,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     bar.close()
     train_time += time.perf_counter() - ep_start if ep_len else 0.0
     t_end = time.perf_counter()
-    compile_time = agent.compiled.compile_time_s if getattr(agent, "compiled", None) is not None else 0.0
+    compile_time = _compile_time(agent)
     wall_train = t_end - t_train_start - eval_time - compile_time
     learn_steps = cfg.steps - min(cfg.warmup_steps, cfg.steps)
     if learn_steps > 0 and cfg.warmup_steps > 0:

@@ -89,6 +89,13 @@ class _Compiled:
     """Holds the compiled function; compile time is measured apart; falls back when no compiler works."""
 
     def __init__(self, compile: bool):
+        if compile:
+            # Dynamo caches per code object, guarding on ``self``: every new agent in a process adds
+            # entries, and past the default limit (8) it silently falls back to eager. Studies and
+            # benchmarks build many agents per process, so allow more.
+            cfg = torch._dynamo.config
+            cfg.cache_size_limit = max(cfg.cache_size_limit, 512)
+            cfg.accumulated_cache_size_limit = max(cfg.accumulated_cache_size_limit, 4096)
         self.fn = torch.compile(self._step, fullgraph=True, dynamic=False) if compile else self._step
         self.compile_time_s = 0.0
         self._seen: set = set()
