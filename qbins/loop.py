@@ -193,7 +193,11 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     for name in ("critic_loss", "actor_loss"):
         series = per_episode[per_episode.metric == name].value if len(per_episode) else []
         quality.update(loss_stability(series, name))
-    ep_times = per_episode[per_episode.metric == "episode_time_s"].value if len(per_episode) else pd.Series([])
+    ep_times = pd.Series([], dtype=float)
+    if len(per_episode):  # episodes that trained (warm-up episodes make no updates and would dilute the mean)
+        learning = set(per_episode[per_episode.metric == "critic_loss"].episode)
+        times = per_episode[per_episode.metric == "episode_time_s"]
+        ep_times = times[times.episode.isin(learning)].value
 
     summary = {
         "agent": cfg.agent,
@@ -210,7 +214,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         "eval_return_mean": float(test.mean()) if test.size else None,
         "eval_return_std": float(test.std()) if test.size else None,
         "eval_episodes": int(test.size),
-        "train_time_per_episode_s": float(ep_times.mean()) if len(ep_times) else float("nan"),
+        "train_time_per_episode_s": float(ep_times.mean()) if len(ep_times) else float("nan"),  # learning episodes
         "update_steps": agent.n_updates,
         "compile_time_s": compile_time,
         **quality,

@@ -12,6 +12,7 @@ from qbins.analysis.load import load_study
 from qbins.analysis.report import claims, make_report
 from qbins.config import resolve
 from qbins.study import expand, run_study
+from tests.helpers import TINY_RUN
 
 A = np.array([1.0, 2.0, 3.5, 4.0, 6.0, 7.5])
 B = np.array([0.5, 2.5, 2.0, 3.0, 4.0, 5.0])
@@ -96,7 +97,11 @@ def test_claims_on_a_synthetic_study_with_known_answers(tmp_path):
     assert same.verdict == "not reproduced"
     sig = c.loc["CE final return significantly above SAC (paired t-test)"]
     assert sig.verdict == "reproduced"  # 6 seeds, -150 vs -300 with sd 5
-    assert c.loc["Highest final return on LunarLander"].verdict == "not measurable at this scale"
+    lunar = "KL (the proposed method) has the highest final return on LunarLander"
+    assert c.loc[lunar].verdict == "not measurable at this scale"
+    assert c.loc["SAC takes 0.8-1.2 s per training episode"].verdict == "reproduced"  # fabricated 1.0 s
+    assert c.loc["CE takes 0.33-0.7 s per training episode"].verdict == "not reproduced"  # fabricated 0.3 s
+    assert c.loc["CE has about 11,000-13,000 parameters"].measured == "147,252"
 
 
 def test_too_few_seeds_are_not_called(tmp_path):
@@ -123,17 +128,7 @@ def test_report_files_on_a_fabricated_study(tmp_path):
 
 
 def test_report_on_real_study_runs(tmp_path):
-    sets = dict(
-        steps=250,
-        warmup_steps=100,
-        batch_size=16,
-        hidden=(16, 16),
-        test_episodes=1,
-        q_episodes=1,
-        eval_every=125,
-        eval_episodes=1,
-        buffer_size=500,
-    )
+    sets = {**TINY_RUN, "eval_every": 125, "eval_episodes": 1}
     specs = expand(envs=["Pendulum-v1"], agents=["ce", "kl", "sac"], seeds=(1, 2), sets=sets)
     run_study(specs, tmp_path / "s", workers=2, progress=False)
     make_report(tmp_path / "s", tmp_path / "r")

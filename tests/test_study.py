@@ -16,17 +16,9 @@ import torch
 from qbins.errors import QbinsError
 from qbins.evaluation import loss_stability, q_accuracy, volatility
 from qbins.study import expand, is_done, parse_seeds, run_study
+from tests.helpers import TINY_RUN, cli_sets
 
-TINY = dict(
-    steps=250,
-    warmup_steps=100,
-    batch_size=16,
-    hidden=(16, 16),
-    test_episodes=1,
-    q_episodes=1,
-    eval_every=0,
-    buffer_size=500,
-)
+TINY = TINY_RUN
 
 
 def test_parse_seeds():
@@ -154,18 +146,14 @@ def test_cli_failed_run_exit_code(tmp_path):
         "1",
         "--set",
         "device=nodevice",
-        *[a for k, v in TINY.items() for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")],
+        *cli_sets(TINY),
     ]
     p = subprocess.run(cmd, capture_output=True, text=True)
     assert p.returncode == 1 and "Pendulum-v1/ce/seed_1" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_sigkill_mid_study_then_resume(tmp_path):
-    sets = [
-        a
-        for k, v in {**TINY, "steps": 600}.items()
-        for a in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")
-    ]
+    sets = cli_sets({**TINY, "steps": 600})
     cmd = [
         sys.executable,
         "-m",

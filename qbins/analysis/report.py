@@ -269,43 +269,83 @@ def claims(study: Study) -> pd.DataFrame:
                 "reproduced" if red > need else "not reproduced",
                 note="critic loss: cross-entropy vs MSE are on different scales, so this ratio mixes units",
             )
+    # absolute numbers of Table 3: (label, metric, low, high, claim, note)
+    absolute = [
+        (
+            lab,
+            "train_time_per_episode_s",
+            lo,
+            hi,
+            f"{lab.upper()} takes {lo}-{hi} s per training episode",
+            "absolute times depend on the machine and the episode length; compare ratios",
+        )
+        for lab, (lo, hi) in {"sac": (0.8, 1.2), "ctd4": (0.8, 1.2), "ce": (0.33, 0.7), "kl": (0.31, 0.7)}.items()
+    ]
+    absolute += [
+        (
+            lab,
+            "params_total",
+            lo,
+            hi,
+            f"{lab.upper()} has about {lo:,}-{hi:,} parameters",
+            "online actor and critics as built with the paper's 2x256 MLPs",
+        )
+        for lab, (lo, hi) in {
+            "ce": (11_000, 13_000),
+            "kl": (11_000, 13_000),
+            "sac": (12_000, 14_000),
+            "ctd4": (51_000, 60_000),
+        }.items()
+    ]
+    for lab, col, lo, hi, claim, note in absolute:
+        if have(lab):
+            v = _mean(study, col, lab)
+            add(
+                claim,
+                "Table 3",
+                f"{v:,.2f}" if v < 100 else f"{v:,.0f}",
+                "reproduced" if lo <= v <= hi else "not reproduced",
+                note=note,
+            )
+
     pend = "Pendulum-v1"
     if have("kl", "sac", "ctd4", env=pend):
         best = min(_mean(study, "q_mae", "sac", pend), _mean(study, "q_mae", "ctd4", pend))
-        red = 100 * (1 - _mean(study, "q_mae", "kl", pend) / best)
+        kl_mae = _mean(study, "q_mae", "kl", pend)
+        red = 100 * (1 - kl_mae / best)
+        text = f"{red:.1f}% lower" if red >= 0 else f"{-red:.0f}% higher"
         add(
             "KL has ~10% lower Q-value MAE on Pendulum than the best baseline",
             "Table 3, 4.5.4",
-            f"{red:.1f}% lower",
+            f"{text} (KL {kl_mae:.1f} vs {best:.1f})",
             "reproduced" if red >= 5 else "not reproduced",
             envs=[pend],
+            note="the categorical critic starts near the middle of [V_min, V_max] (-500 on Pendulum) and its mean "
+            "error decays only like TD's (gamma per effective target update); scalar critics start near 0",
         )
     else:
         add("KL has ~10% lower Q-value MAE on Pendulum", "Table 3, 4.5.4", "-", nm)
-    lunar = "LunarLanderContinuous-v3"
-    if (study.runs.env == lunar).any():
-        r = study.runs[study.runs.env == lunar].groupby("label").eval_return_mean.mean()
-        add(
+    best_claims = [
+        (
+            "LunarLanderContinuous-v3",
+            CLASSIFIERS,
             "KL (the proposed method) has the highest final return on LunarLander",
             "Table 3, 4.5.1",
-            f"best: {r.idxmax()} ({r.max():.1f})",
-            "reproduced" if r.idxmax() in CLASSIFIERS else "not reproduced",
-            envs=[lunar],
-        )
-    else:
-        add("Highest final return on LunarLander", "Table 3, 4.5.1", "-", nm)
-    bip = "BipedalWalker-v3"
-    if (study.runs.env == bip).any():
-        r = study.runs[study.runs.env == bip].groupby("label").eval_return_mean.mean()
-        add(
-            "CTD4 is best on BipedalWalker",
-            "Table 3",
-            f"best: {r.idxmax()} ({r.max():.1f})",
-            "reproduced" if r.idxmax() == "ctd4" else "not reproduced",
-            envs=[bip],
-        )
-    else:
-        add("CTD4 is best on BipedalWalker", "Table 3", "-", nm)
+        ),
+        ("BipedalWalker-v3", ("ctd4",), "CTD4 is best on BipedalWalker", "Table 3"),
+    ]
+    for env, winners, claim, source in best_claims:
+        if (study.runs.env == env).any():
+            r = study.runs[study.runs.env == env].groupby("label").eval_return_mean.mean()
+            add(
+                claim,
+                source,
+                f"best: {r.idxmax()} ({r.max():.1f})",
+                "reproduced" if r.idxmax() in winners else "not reproduced",
+                envs=[env],
+            )
+        else:
+            add(claim, source, "-", nm)
     if have("ce", "kl"):
         ce = study.runs[study.runs.label == "ce"].set_index(["env", "seed"]).eval_return_mean
         kl = study.runs[study.runs.label == "kl"].set_index(["env", "seed"]).eval_return_mean

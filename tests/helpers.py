@@ -1,0 +1,21 @@
+"""Shared test settings."""
+
+# overrides for very short study runs (seconds each)
+TINY_RUN = dict(
+    steps=250,
+    warmup_steps=100,
+    batch_size=16,
+    hidden=(16, 16),
+    test_episodes=1,
+    q_episodes=1,
+    eval_every=0,
+    buffer_size=500,
+)
+
+
+def cli_sets(overrides: dict) -> list[str]:
+    """{'hidden': (16, 16), 'steps': 5} -> ['--set', 'hidden=16,16', '--set', 'steps=5']."""
+    out = []
+    for k, v in overrides.items():
+        out += ["--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}"]
+    return out
