@@ -86,7 +86,7 @@ def to_html(blocks: list[Block], title: str) -> str:
     css = (
         "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
         "table{border-collapse:collapse;margin:1em 0;font-size:0.85em}td,th{border:1px solid #ccc;"
-        "padding:3px 7px;text-align:right}th{background:#f3f3f3}td:first-child{text-align:left}"
+        "padding:3px 7px;text-align:left}th{background:#f3f3f3}td.num{text-align:right}"
         "img{max-width:100%;border:1px solid #eee}figcaption{color:#555;font-size:0.9em}"
         ".reproduced{color:#1a7f37;font-weight:600}.not-reproduced{color:#b42318;font-weight:600}"
     )
@@ -106,7 +106,7 @@ def to_html(blocks: list[Block], title: str) -> str:
             for row in df.itertuples(index=False):
                 cells = []
                 for v in row:
-                    cls = ""
+                    cls = " class='num'" if isinstance(v, int | float | np.number) else ""
                     if isinstance(v, str) and v.startswith(("reproduced", "not reproduced")):
                         cls = " class='reproduced'" if v.startswith("reproduced") else " class='not-reproduced'"
                     cells.append(f"<td{cls}>{html.escape(_fmt(v))}</td>")
