@@ -189,15 +189,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         quality = q_accuracy(agent, eval_env, cfg.q_episodes, cfg.seed + Q_SEED_OFFSET, cfg.gamma)
     env.close()
     eval_env.close()
-    per_episode = pd.DataFrame([r for r in rows if r["split"] == "train"])
-    for name in ("critic_loss", "actor_loss"):
-        series = per_episode[per_episode.metric == name].value if len(per_episode) else []
-        quality.update(loss_stability(series, name))
-    ep_times = pd.Series([], dtype=float)
-    if len(per_episode):  # episodes that trained (warm-up episodes make no updates and would dilute the mean)
-        learning = set(per_episode[per_episode.metric == "critic_loss"].episode)
-        times = per_episode[per_episode.metric == "episode_time_s"]
-        ep_times = times[times.episode.isin(learning)].value
+    quality.update(episode_stats(rows))
 
     summary = {
         "agent": cfg.agent,
@@ -214,7 +206,6 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         "eval_return_mean": float(test.mean()) if test.size else None,
         "eval_return_std": float(test.std()) if test.size else None,
         "eval_episodes": int(test.size),
-        "train_time_per_episode_s": float(ep_times.mean()) if len(ep_times) else float("nan"),  # learning episodes
         "update_steps": agent.n_updates,
         "compile_time_s": compile_time,
         **quality,
@@ -230,6 +221,19 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     if tb is not None:
         tb.close()
     return summary, agent
+
+
+def episode_stats(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Loss stability of the per-episode critic/actor losses and the mean wall time of the episodes
+    that trained (warm-up episodes make no updates and would dilute the mean)."""
+    train = pd.DataFrame([r for r in rows if r["split"] == "train"], columns=["episode", "metric", "value"])
+    out: dict[str, float] = {}
+    for name in ("critic_loss", "actor_loss"):
+        out.update(loss_stability(train[train.metric == name].value, name))
+    learning = set(train[train.metric == "critic_loss"].episode)
+    times = train[(train.metric == "episode_time_s") & train.episode.isin(learning)].value
+    out["train_time_per_episode_s"] = float(times.mean()) if len(times) else float("nan")
+    return out
 
 
 def checkpoint(agent, cfg: Config) -> dict[str, Any]:

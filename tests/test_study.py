@@ -240,3 +240,14 @@ def test_volatility_on_hand_made_series():
     assert np.isclose(volatility([0.0, 1.0, 3.0]), 0.5)  # diffs 1, 2
     s = loss_stability([1.0, -7.0, 2.0, float("nan")], "critic_loss")
     assert s["critic_loss_max_abs"] == 7.0 and np.isclose(s["critic_loss_volatility"], 8.5)
+
+
+def test_episode_stats_skip_warmup_episodes():
+    from qbins.loop import episode_stats
+
+    rows = [dict(split="train", episode=e, metric="episode_time_s", value=t) for e, t in [(1, 0.01), (2, 1.0), (3, 3.0)]]
+    rows += [dict(split="train", episode=e, metric="critic_loss", value=v) for e, v in [(2, 1.0), (3, 4.0)]]
+    s = episode_stats(rows)
+    assert s["train_time_per_episode_s"] == 2.0  # episode 1 made no update
+    assert s["critic_loss_max_abs"] == 4.0
+    assert np.isnan(s["actor_loss_volatility"])  # no actor loss logged
