@@ -13,7 +13,7 @@ from qbins.errors import QbinsError
 
 
 def _train(args: argparse.Namespace) -> int:
-    from qbins import api
+    from qbins import api, io
     from qbins.agents import build_agent
     from qbins.config import parse_sets
     from qbins.envs import dims, make_env
@@ -55,7 +55,7 @@ def _train(args: argparse.Namespace) -> int:
         raise QbinsError("--out is required: the run directory to write")
     run = api.train(cfg, out=args.out, progress=True)
     s = run.summary
-    print(json.dumps({k: v for k, v in s.items() if k != "torch_version"}, indent=2))
+    print(json.dumps(io.finite({k: v for k, v in s.items() if k != "torch_version"}), indent=2))
     return 0
 
 

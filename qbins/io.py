@@ -27,21 +27,21 @@ def _atomic(path: Path, write) -> None:
         raise
 
 
-def _finite(obj: Any) -> Any:
+def finite(obj: Any) -> Any:
     """NaN and infinities become null: the file stays strict JSON."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
+        return {k: finite(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
+        return [finite(v) for v in obj]
     return obj
 
 
 def write_json(path, obj: Any) -> None:
     def w(tmp):
         with open(tmp, "w") as fh:
-            json.dump(_finite(obj), fh, indent=2, allow_nan=False)
+            json.dump(finite(obj), fh, indent=2, allow_nan=False)
             fh.write("\n")
 
     _atomic(Path(path), w)

@@ -81,7 +81,14 @@ def test_update_returns_detached_scalar_metrics(name):
 def test_pendulum_parameter_counts():
     # (3 + 1) -> 256 -> 256 -> out: 1,280 + 65,792 + 257 * out
     counts = {n: build_agent(qbins.make_config(n, "Pendulum-v1"), OBS, ACT).params_critic() for n in AGENTS}
-    assert counts == {"ce": 80_179, "kl": 80_179, "sac": 134_658, "td3": 134_658, "ctd4": 403_974}
+    assert counts == {
+        "ce": 80_179,
+        "kl": 80_179,
+        "sac": 134_658,
+        "td3": 134_658,
+        "ctd4": 403_974,
+        "ctd4_authors": 403_974,
+    }
     assert build_agent(qbins.make_config("ce", "Pendulum-v1"), OBS, ACT).params_actor() == 1_024 + 65_792 + 257
 
 

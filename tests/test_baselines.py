@@ -102,3 +102,9 @@ def test_lower_bound_runs_for_every_agent(name, lower_bound):
 def test_baseline_learns_pendulum(name):
     run = qbins.train(name, "Pendulum-v1", seed=1, steps=20_000, test_episodes=20, eval_every=0)
     assert run.summary["eval_return_mean"] >= -300, run.summary
+
+
+def test_ctd4_authors_preset_learning_rates():
+    cfg = qbins.make_config("ctd4_authors", "Pendulum-v1")
+    assert (cfg.actor_lr, cfg.critic_lr, cfg.policy_delay, cfg.n_critics) == (1e-4, 1e-3, 2, 3)
+    assert qbins.make_config("ctd4", "Pendulum-v1").critic_lr == 3e-4  # Table 2 by default

@@ -245,7 +245,9 @@ def test_volatility_on_hand_made_series():
 def test_episode_stats_skip_warmup_episodes():
     from qbins.loop import episode_stats
 
-    rows = [dict(split="train", episode=e, metric="episode_time_s", value=t) for e, t in [(1, 0.01), (2, 1.0), (3, 3.0)]]
+    rows = [
+        dict(split="train", episode=e, metric="episode_time_s", value=t) for e, t in [(1, 0.01), (2, 1.0), (3, 3.0)]
+    ]
     rows += [dict(split="train", episode=e, metric="critic_loss", value=v) for e, v in [(2, 1.0), (3, 4.0)]]
     s = episode_stats(rows)
     assert s["train_time_per_episode_s"] == 2.0  # episode 1 made no update

@@ -56,6 +56,13 @@ AGENTS: dict[str, AgentSpec] = {
     "sac": AgentSpec("sac", "Haarnoja et al. 2018 (SAC v2)", _sac, dict(n_critics=2, policy_delay=1, target_noise=0.0)),
     "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", _td3, dict(n_critics=2, **_DELAYED)),
     "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", _ctd4, dict(n_critics=3, **_DELAYED)),
+    # the CTD4 authors' own learning rates (actor 1e-4, critic 1e-3) instead of Table 2's 3e-4
+    "ctd4_authors": AgentSpec(
+        "ctd4_authors",
+        "Valencia et al. 2024 (CTD4, authors' lrs)",
+        _ctd4,
+        dict(n_critics=3, actor_lr=1e-4, critic_lr=1e-3, **_DELAYED),
+    ),
 }
 
 
