@@ -245,7 +245,8 @@ def claims(study: Study) -> pd.DataFrame:
                     "abstract, Table 3",
                     f"{red:.1f}% less",
                     "reproduced" if red >= 40 else "not reproduced",
-                    note="wall time per learning episode, evaluation excluded, same machine and loop; reproduced when >= 40% less",
+                    note="wall time per learning episode, evaluation excluded, same machine and loop; "
+                    "reproduced when >= 40% less",
                 )
             else:
                 add(f"{a.upper()} needs 40-60% less training time than {b.upper()}", "abstract, Table 3", "-", nm)
