@@ -128,8 +128,9 @@ def test_failing_run_is_recorded_and_others_finish(tmp_path):
     assert list(index.status) == ["ok", "ok", "failed"]
 
 
-def test_cli_failed_run_exit_code(tmp_path):
-    cmd = [
+def study_cmd(out, agents, seeds, workers, sets):
+    """The `qbins study` command line for a Pendulum grid."""
+    return [
         sys.executable,
         "-m",
         "qbins.cli",
@@ -137,41 +138,25 @@ def test_cli_failed_run_exit_code(tmp_path):
         "--envs",
         "Pendulum-v1",
         "--agents",
-        "ce",
+        *agents,
         "--seeds",
-        "1",
+        seeds,
         "--out",
-        str(tmp_path),
+        str(out),
         "--workers",
-        "1",
-        "--set",
-        "device=nodevice",
-        *cli_sets(TINY),
+        str(workers),
+        *cli_sets(sets),
     ]
+
+
+def test_cli_failed_run_exit_code(tmp_path):
+    cmd = study_cmd(tmp_path, ["ce"], "1", 1, {**TINY, "device": "nodevice"})
     p = subprocess.run(cmd, capture_output=True, text=True)
     assert p.returncode == 1 and "Pendulum-v1/ce/seed_1" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_sigkill_mid_study_then_resume(tmp_path):
-    sets = cli_sets({**TINY, "steps": 600})
-    cmd = [
-        sys.executable,
-        "-m",
-        "qbins.cli",
-        "study",
-        "--envs",
-        "Pendulum-v1",
-        "--agents",
-        "ce",
-        "sac",
-        "--seeds",
-        "1-3",
-        "--out",
-        str(tmp_path),
-        "--workers",
-        "2",
-        *sets,
-    ]
+    cmd = study_cmd(tmp_path, ["ce", "sac"], "1-3", 2, {**TINY, "steps": 600})
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and not list(tmp_path.glob("*/*/*/summary.json")):
