@@ -102,6 +102,19 @@ def qbins_env_rate(agent_name: str, warmup: int, steps: int, **overrides) -> flo
     return run.summary["learn_steps_per_s"]  # compile time excluded (reported by the run)
 
 
+def _peer_settings(warmup: int) -> dict[str, Any]:
+    """SB3 / sbx settings matching qbins': 2x256, batch 256, one update per env step after ``warmup``."""
+    return dict(
+        learning_starts=warmup,
+        batch_size=256,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs=dict(net_arch=[256, 256]),
+        seed=1,
+        verbose=0,
+    )
+
+
 def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
     try:
         import stable_baselines3 as sb3
@@ -117,19 +130,7 @@ def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
                 Clock.t_learn = time.perf_counter()
             return True
 
-    cls = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo]
-    model = cls(
-        "MlpPolicy",
-        ENV,
-        learning_starts=warmup,
-        batch_size=256,
-        train_freq=1,
-        gradient_steps=1,
-        policy_kwargs=dict(net_arch=[256, 256]),
-        seed=1,
-        device="cpu",
-        verbose=0,
-    )
+    model = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo]("MlpPolicy", ENV, device="cpu", **_peer_settings(warmup))
     model.learn(warmup + steps, callback=Clock())
     return steps / (time.perf_counter() - Clock.t_learn)
 
@@ -140,16 +141,7 @@ def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
         import sbx
     except ImportError:
         return None
-    cls = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]
-    model = cls(
-        "MlpPolicy",
-        ENV,
-        learning_starts=warmup,
-        batch_size=256,
-        policy_kwargs=dict(net_arch=[256, 256]),
-        seed=1,
-        verbose=0,
-    )
+    model = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]("MlpPolicy", ENV, **_peer_settings(warmup))
     model.learn(warmup + 50)
     t0 = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)

@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad
 
 from qbins.buffer import Batch
+from qbins.functional.polyak import polyak_update
 
 
 class _Method(nn.Module):
@@ -58,12 +59,12 @@ def _adam(params, grads, state, opt: torch.optim.Optimizer) -> None:
 class _Net:
     """A module's parameters as a name -> tensor dict (prefixed for a ``_Method`` wrapper), plus Adam state."""
 
-    def __init__(self, module: nn.Module, opt: torch.optim.Optimizer | None, prefix: str = "m."):
-        self.module, self.opt, self.prefix = module, opt, prefix
+    def __init__(self, module: nn.Module, opt: torch.optim.Optimizer, prefix: str = "m."):
+        self.opt, self.prefix = opt, prefix
         self.names = [n for n, _ in module.named_parameters()]
         self.params = [p for _, p in module.named_parameters()]
         self.buffers = {f"{prefix}{k}": v for k, v in module.named_buffers()}
-        self.state = _adam_state(opt, self.params) if opt is not None else None
+        self.state = _adam_state(opt, self.params)
 
     def live(self) -> dict[str, Tensor]:
         return dict(zip(self.names, self.params))
@@ -79,16 +80,13 @@ class _Net:
         _adam(self.params, [grads[n] for n in self.names], self.state, self.opt)
 
 
-def _polyak(pairs, tau: float) -> None:
-    for online, target in pairs:
-        for p, tp in zip(online.parameters(), target.parameters()):
-            tp.lerp_(p, tau)
-
-
 class _Compiled:
     """Holds the compiled function; compile time is measured apart; falls back when no compiler works."""
 
-    def __init__(self, compile: bool):
+    def __init__(self, agent, compile: bool):
+        self.agent = agent
+        self.critic = _Net(agent.critic, agent.critic_opt)
+        self._loss, self._q = _Method(agent.critic, "loss"), _Method(agent.critic, "q_value")
         if compile:
             # Dynamo caches per code object, guarding on ``self``: every new agent in a process adds
             # entries, and past the default limit (8) it silently falls back to eager. Studies and
@@ -99,6 +97,10 @@ class _Compiled:
         self.fn = torch.compile(self._step, fullgraph=True, dynamic=False) if compile else self._step
         self.compile_time_s = 0.0
         self._seen: set = set()
+
+    def _critic_objective(self, params, obs, act, target):
+        loss, metrics = functional_call(self._loss, self.critic.keyed(params), (obs, act, target))
+        return loss, (loss.detach(), metrics)
 
     def _step(self, *args):
         raise NotImplementedError
@@ -126,15 +128,8 @@ class CompiledUpdate(_Compiled):
     """``update`` of a ``DeterministicAgent`` (ce, kl, td3, ctd4)."""
 
     def __init__(self, agent, compile: bool = True):
-        self.agent = agent
-        self.critic = _Net(agent.critic, agent.critic_opt)
         self.actor = _Net(agent.actor, agent.actor_opt, prefix="")
-        self._loss, self._q = _Method(agent.critic, "loss"), _Method(agent.critic, "q_value")
-        super().__init__(compile)
-
-    def _critic_objective(self, params, obs, act, target):
-        loss, metrics = functional_call(self._loss, self.critic.keyed(params), (obs, act, target))
-        return loss, (loss.detach(), metrics)
+        super().__init__(agent, compile)
 
     def _actor_objective(self, params, frozen_critic, obs):
         act = functional_call(self.agent.actor, params, (obs,))
@@ -153,7 +148,8 @@ class CompiledUpdate(_Compiled):
             agrads, actor_loss = grad(self._actor_objective, has_aux=True)(self.actor.live(), self.critic.frozen(), obs)
             with torch.no_grad():
                 self.actor.step(agrads)
-                _polyak([(a.critic, a.critic_target), (a.actor, a.actor_target)], a.cfg.tau)
+                polyak_update(a.critic, a.critic_target, a.cfg.tau)
+                polyak_update(a.actor, a.actor_target, a.cfg.tau)
             metrics["actor_loss"] = actor_loss
         return metrics
 
@@ -165,17 +161,10 @@ class CompiledSACUpdate(_Compiled):
     """``update`` of a ``SACAgent``, in SB3's order: temperature, critics, actor, Polyak."""
 
     def __init__(self, agent, compile: bool = True):
-        self.agent = agent
-        self.critic = _Net(agent.critic, agent.critic_opt)
         self.actor = _Net(agent.actor, agent.actor_opt)
         self.alpha_state = _adam_state(agent.alpha_opt, [agent.log_alpha])
-        self._loss, self._q = _Method(agent.critic, "loss"), _Method(agent.critic, "q_value")
         self._sample = _Method(agent.actor, "sample")
-        super().__init__(compile)
-
-    def _critic_objective(self, params, obs, act, target):
-        loss, metrics = functional_call(self._loss, self.critic.keyed(params), (obs, act, target))
-        return loss, (loss.detach(), metrics)
+        super().__init__(agent, compile)
 
     def _actor_objective(self, params, frozen_critic, obs, eps, alpha):
         act, log_prob = functional_call(self._sample, self.actor.keyed(params), (obs, eps))
@@ -200,7 +189,7 @@ class CompiledSACUpdate(_Compiled):
         )
         with torch.no_grad():
             self.actor.step(agrads)
-            _polyak([(a.critic, a.critic_target)], a.cfg.tau)
+            polyak_update(a.critic, a.critic_target, a.cfg.tau)
         return {
             **metrics,
             "critic_loss": loss,
