@@ -32,7 +32,8 @@ class Config:
     agent: str = _f("ce", "agent name: ce, kl, sac, td3, ctd4")
     env: str = _f("Pendulum-v1", "Gymnasium id of a task with a Box action space")
     seed: int = _f(1, "seed for torch, numpy, the env and its action space")
-    steps: int = _f(20_000, "environment steps of training")
+    steps: int = _f(20_000, "environment steps of training (an upper bound when `episodes` is set)")
+    episodes: int = _f(0, "train until N training episodes have ended (0: no episode budget, `steps` alone)")
     warmup_steps: int = _f(1_000, "initial steps with uniformly random actions, no updates")
     eval_every: int = _f(2_000, "evaluate the deterministic policy every N steps (0: never)")
     eval_episodes: int = _f(10, "episodes per periodic evaluation")
@@ -73,7 +74,7 @@ class Config:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
-        for name in ["steps", "warmup_steps", "eval_every", "test_episodes", "q_episodes", "threads"]:
+        for name in ["steps", "episodes", "warmup_steps", "eval_every", "test_episodes", "q_episodes", "threads"]:
             if getattr(self, name) < 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if self.num_atoms < 2:

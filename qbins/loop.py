@@ -103,7 +103,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     eval_env = make_env(cfg.env)
     obs_dim, act_dim = dims(env)
     agent = build_agent(cfg, obs_dim, act_dim)
-    buffer = ReplayBuffer(min(cfg.buffer_size, max(cfg.steps, 1)), obs_dim, act_dim, cfg.gamma, cfg.device)
+    buffer = ReplayBuffer(min(cfg.buffer_size, max(step_bound(cfg, env), 1)), obs_dim, act_dim, cfg.gamma, cfg.device)
     sampler = torch.Generator().manual_seed(cfg.seed)
     tb = _tb_writer(out)
     if out is not None:
@@ -117,7 +117,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
             if tb is not None:
                 tb.add_scalar(f"{split}/{k}", v, step)
 
-    bar = _Progress(cfg.steps, f"{cfg.agent}/{cfg.env}/seed{cfg.seed}", progress)
+    bar = _Progress(step_bound(cfg, env), f"{cfg.agent}/{cfg.env}/seed{cfg.seed}", progress)
     obs, _ = env.reset(seed=cfg.seed)
     agent.reset_noise()
     ep, ep_return, ep_len, last_return = 0, 0.0, 0, None
@@ -126,7 +126,9 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     train_time, ep_start, compile_at_ep_start = 0.0, time.perf_counter(), 0.0
     t_train_start = time.perf_counter()
     eval_time = 0.0
-    for step in range(1, cfg.steps + 1):
+    step = 0
+    while step < cfg.steps and not (cfg.episodes and ep >= cfg.episodes):
+        step += 1
         if step <= cfg.warmup_steps:
             action = env.action_space.sample()
         else:
@@ -169,7 +171,8 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     t_end = time.perf_counter()
     compile_time = _compile_time(agent)
     wall_train = t_end - t_train_start - eval_time - compile_time
-    learn_steps = cfg.steps - min(cfg.warmup_steps, cfg.steps)
+    total_steps = step
+    learn_steps = total_steps - min(cfg.warmup_steps, total_steps)
     if learn_steps > 0 and cfg.warmup_steps > 0:
         learn_time = t_end - t_learn_start - (eval_time - eval_at_learn_start) - compile_time
     else:
@@ -181,7 +184,7 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         for i, r in enumerate(test):
             rows.append(
                 dict(
-                    split="test", step=cfg.steps, episode=i + 1, wall_time_s=train_time, metric="return", value=float(r)
+                    split="test", step=total_steps, episode=i + 1, wall_time_s=train_time, metric="return", value=float(r)
                 )
             )
     quality: dict[str, Any] = {}
@@ -195,10 +198,10 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
         "agent": cfg.agent,
         "env": cfg.env,
         "seed": cfg.seed,
-        "total_steps": cfg.steps,
+        "total_steps": total_steps,
         "episodes": ep,
         "wall_time_s": wall_train,
-        "train_steps_per_s": cfg.steps / wall_train if wall_train > 0 else float("nan"),
+        "train_steps_per_s": total_steps / wall_train if wall_train > 0 else float("nan"),
         "learn_steps_per_s": learn_steps / learn_time if learn_steps > 0 and learn_time > 0 else float("nan"),
         "params_actor": agent.params_actor(),
         "params_critic": agent.params_critic(),
@@ -221,6 +224,14 @@ def train(cfg: Config, out: str | Path | None = None, *, progress: bool | None =
     if tb is not None:
         tb.close()
     return summary, agent
+
+
+def step_bound(cfg: Config, env) -> int:
+    """Most env steps the run can take: ``steps``, or fewer when an episode budget with a time limit binds."""
+    limit = getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
+    if cfg.episodes and limit:
+        return min(cfg.steps, cfg.episodes * int(limit))
+    return cfg.steps
 
 
 def episode_stats(rows: list[dict[str, Any]]) -> dict[str, float]:

@@ -28,7 +28,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         seeds=(1, 2, 3),
         sets=dict(steps=10_000, eval_every=1_000, eval_episodes=5, test_episodes=20, q_episodes=5),
     ),
-    "paper": dict(envs=PAPER_TASKS, agents=ALL_AGENTS, seeds=tuple(range(1, 31)), sets=dict(test_episodes=100)),
+    # The paper's budget: Algorithm 1 loops over N = 100 training episodes per task (its figures'
+    # x-axis). ``steps`` is only an upper bound (100 x BipedalWalker's 1,600-step time limit). The
+    # warm-up is 1,000 random steps on every task: the task presets' 10,000 would be ~100 random
+    # LunarLander episodes, the whole budget.
+    "paper": dict(
+        envs=PAPER_TASKS,
+        agents=ALL_AGENTS,
+        seeds=tuple(range(1, 31)),
+        sets=dict(episodes=100, steps=200_000, warmup_steps=1_000, eval_every=5_000, test_episodes=100),
+    ),
+    # RL Zoo's step budgets (the task presets: 20k / 50k / 500k / 500k steps), 30 seeds.
+    "zoo": dict(envs=PAPER_TASKS, agents=ALL_AGENTS, seeds=tuple(range(1, 31)), sets=dict(test_episodes=100)),
 }
 
 

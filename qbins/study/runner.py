@@ -131,9 +131,40 @@ class _Display:
             self.bar.close()
 
 
-def _write_index(out: Path, rows: dict[str, dict[str, Any]], order: list[RunSpec]) -> None:
-    table = pd.DataFrame([rows[s.name] for s in order if s.name in rows])
+def _previous_index(out: Path, specs: list[RunSpec]) -> list[dict[str, Any]]:
+    """Rows of ``out/results.csv`` for runs outside this invocation's grid whose directory still
+    holds a result: several invocations (e.g. one per task) can share one study directory."""
+    try:
+        table = pd.read_csv(out / "results.csv")
+    except (OSError, ValueError):
+        return []
+    names = {s.name for s in specs}
+    keep = [
+        r
+        for r in table.to_dict("records")
+        if r.get("run") not in names
+        and isinstance(r.get("path"), str)
+        and ((out / r["path"] / "summary.json").is_file() or (out / r["path"] / "error.json").is_file())
+    ]
+    return keep
+
+
+def _write_index(out: Path, rows: dict[str, dict[str, Any]], order: list[RunSpec], previous=()) -> None:
+    table = pd.DataFrame([*previous, *(rows[s.name] for s in order if s.name in rows)])
     io.write_csv(out / "results.csv", table)
+
+
+def _write_study_json(out: Path, specs: list[RunSpec], executor: str) -> None:
+    """``study.json``: every run this directory's invocations asked for (later ones win per run)."""
+    runs: dict[str, dict[str, Any]] = {}
+    try:
+        for r in io.read_json(out / "study.json").get("runs", []):
+            runs[RunSpec(r["env"], r["label"], r["agent"], r["seed"]).name] = r
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass
+    for s in specs:
+        runs[s.name] = asdict(s)
+    io.write_json(out / "study.json", {"runs": list(runs.values()), "executor": executor})
 
 
 def _local(todo: list[RunSpec], out: Path, workers: int):
@@ -192,7 +223,8 @@ def run_study(
         raise QbinsError(f"--workers {workers} is invalid: must be a positive integer")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    io.write_json(out / "study.json", {"runs": [asdict(s) for s in specs], "executor": executor})
+    _write_study_json(out, specs, executor)
+    previous = _previous_index(out, specs)
     rows: dict[str, dict[str, Any]] = {}
     todo = []
     for spec in specs:
@@ -200,14 +232,14 @@ def run_study(
             rows[spec.name] = _row(spec, out, {"status": "ok", **io.read_json(spec.path(out) / "summary.json")})
         else:
             todo.append(spec)
-    _write_index(out, rows, specs)
+    _write_index(out, rows, specs, previous)
     display = _Display(len(specs), len(specs) - len(todo), progress)
     stream = _local(todo, out, workers) if executor == "local" else _ray(todo, out, workers, address)
     try:
         for spec, result, running in stream if todo else ():
             if spec is not None:
                 rows[spec.name] = _row(spec, out, result)
-                _write_index(out, rows, specs)
+                _write_index(out, rows, specs, previous)
             display.update(spec, result["status"] if result else None, running)
     finally:
         display.close()
