@@ -15,15 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from qbins import io
 from qbins.agents import Agent, build_agent
-from qbins.config import Config, resolve
+from qbins.config import Config, load_config, resolve
 from qbins.envs import make_env
 from qbins.errors import QbinsError
 from qbins.evaluation import evaluate_agent
-from qbins.loop import TEST_SEED_OFFSET
+from qbins.loop import TEST_SEED_OFFSET, load_into, load_torch
 from qbins.loop import train as _train
 
 
@@ -68,12 +67,28 @@ def train(
     env: str = "Pendulum-v1",
     out: str | Path | None = None,
     progress: bool | None = False,
+    overwrite: bool = False,
     **overrides: Any,
 ) -> Run:
-    """Train an agent (name or full Config) and return the Run; writes ``out`` if given."""
+    """Train an agent (name or full Config) and return the Run; writes ``out`` if given.
+
+    ``out`` must not hold a run already unless ``overwrite=True``; ``resume`` continues one."""
     cfg = agent if isinstance(agent, Config) else make_config(agent, env, **overrides)
-    summary, trained = _train(cfg, out, progress=progress)
+    summary, trained = _train(cfg, out, progress=progress, overwrite=overwrite)
     return Run(cfg, trained, summary, Path(out) if out is not None else None)
+
+
+def resume(run_dir: str | Path, progress: bool | None = False) -> Run:
+    """Continue a killed run from its last periodic checkpoint (``run_dir/resume.pt``); the
+    finished run is bit-identical to one that was never interrupted (timings aside)."""
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise QbinsError(f"run directory {str(path)!r} does not exist")
+    if (path / "summary.json").is_file():
+        raise QbinsError(f"run directory {str(path)!r} holds a finished run: nothing to resume")
+    cfg = load_config(str(path / "config.json"))
+    summary, trained = _train(cfg, path, progress=progress, resume=True)
+    return Run(cfg, trained, summary, path)
 
 
 def load(run_dir: str | Path) -> Run:
@@ -84,10 +99,13 @@ def load(run_dir: str | Path) -> Run:
         raise QbinsError(f"run directory {str(path)!r} does not exist")
     if not ckpt_path.is_file():
         raise QbinsError(f"run directory {str(path)!r} has no checkpoint.pt: is it a finished qbins run?")
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    cfg = Config.from_dict(ckpt["config"]).replace(device="cpu")
-    agent = build_agent(cfg, ckpt["obs_dim"], ckpt["act_dim"])
-    agent.load_state_dict(ckpt["state_dict"])
-    agent.load_extra_state(ckpt["extra_state"])
+    ckpt = load_torch(ckpt_path)
+    try:
+        cfg = Config.from_dict(ckpt["config"]).replace(device="cpu")
+        agent = build_agent(cfg, int(ckpt["obs_dim"]), int(ckpt["act_dim"]))
+        load_into(agent, ckpt)
+    except (KeyError, TypeError, RuntimeError, ValueError) as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise QbinsError(f"cannot load {str(ckpt_path)!r}: not a valid qbins checkpoint ({reason[:200]})") from None
     summary = io.read_json(path / "summary.json") if (path / "summary.json").is_file() else {}
     return Run(cfg, agent, summary, path)

@@ -72,6 +72,27 @@ class ReplayBuffer:
         idx = (torch.arange(rewards.size) + start) % self.capacity
         self.return_to_go[idx.to(self.device)] = g.to(self.device)
 
+    _FIELDS = ("obs", "next_obs", "act", "reward", "terminated", "return_to_go")
+
+    def state_dict(self) -> dict:
+        """The stored transitions (only the filled part) and the ring pointer, for resume checkpoints."""
+        n = self.size
+        return {
+            "ptr": self.ptr,
+            "size": n,
+            "episode_rewards": list(self._episode_rewards),
+            **{k: getattr(self, k)[:n].cpu().clone() for k in self._FIELDS},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        n = int(state["size"])
+        if n > self.capacity:
+            raise ValueError(f"buffer state holds {n} transitions, more than the capacity {self.capacity}")
+        for k in self._FIELDS:
+            getattr(self, k)[:n] = state[k].to(self.device)
+        self.ptr, self.size = int(state["ptr"]), n
+        self._episode_rewards = list(state["episode_rewards"])
+
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         idx = torch.randint(0, self.size, (batch_size,), generator=generator, device="cpu").to(self.device)
         return Batch(

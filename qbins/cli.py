@@ -18,7 +18,19 @@ def _train(args: argparse.Namespace) -> int:
     from qbins.config import parse_sets
     from qbins.envs import dims, make_env
 
+    if args.resume is not None:
+        run = api.resume(args.resume, progress=True)
+        print(json.dumps(io.finite({k: v for k, v in run.summary.items() if k != "torch_version"}), indent=2))
+        return 0
     overrides = parse_sets(args.set)
+    if args.config is not None:
+        from qbins.config import load_config
+
+        base = load_config(args.config).to_dict()
+        args.agent, args.env = args.agent or base.pop("agent"), args.env or base.pop("env")
+        base.pop("agent", None), base.pop("env", None)
+        overrides = {**base, **overrides}
+    args.agent, args.env = args.agent or "ce", args.env or "Pendulum-v1"
     for key in ("seed", "steps"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
@@ -53,7 +65,7 @@ def _train(args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         raise QbinsError("--out is required: the run directory to write")
-    run = api.train(cfg, out=args.out, progress=True)
+    run = api.train(cfg, out=args.out, progress=True, overwrite=args.force)
     s = run.summary
     print(json.dumps(io.finite({k: v for k, v in s.items() if k != "torch_version"}), indent=2))
     return 0
@@ -100,7 +112,14 @@ def _study(args: argparse.Namespace) -> int:
         print(f"{len(specs)} runs -> {out}")
         return 0
     t0 = time.perf_counter()
-    result = run_study(specs, out, executor=args.executor, workers=args.workers, address=args.address)
+    result = run_study(
+        specs,
+        out,
+        executor=args.executor,
+        workers=args.workers,
+        address=args.address,
+        rerun_changed=getattr(args, "rerun_changed", False),
+    )
     print(
         f"study: {len(specs)} runs in {out} ({time.perf_counter() - t0:.0f}s this invocation); index: {out}/results.csv"
     )
@@ -139,6 +158,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         workers=args.workers,
         address=None,
         dry_run=False,
+        rerun_changed=False,
     )
     rc = _study(args_study)
     report_out = args.report_out or str(Path(study_out) / "report")
@@ -184,8 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=f"--set keys:\n{keys}",
     )
-    t.add_argument("--agent", default="ce", help=f"one of: {', '.join(AGENTS)} (default ce)")
-    t.add_argument("--env", default="Pendulum-v1", help="Gymnasium id with a Box action space")
+    t.add_argument("--agent", default=None, help=f"one of: {', '.join(AGENTS)} (default ce)")
+    t.add_argument("--env", default=None, help="Gymnasium id with a Box action space (default Pendulum-v1)")
     t.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
     t.add_argument("--steps", type=int, default=None, help="env steps (default: the task preset's budget)")
     t.add_argument("--out", default=None, help="run directory to write")
@@ -194,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--compile", action="store_true", help="compile the whole update (ce, kl, td3, ctd4)")
     t.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default cpu)")
     t.add_argument("--dry-run", action="store_true", help="print the networks and parameter counts, do not train")
+    t.add_argument("--force", action="store_true", help="overwrite a run already in --out")
+    t.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run from its last checkpoint")
+    t.add_argument("--config", default=None, help="start from a config.json (then --agent, --env, --set override it)")
     t.set_defaults(func=_train)
 
     e = sub.add_parser("evaluate", help="run deterministic test episodes of a trained run")
@@ -221,6 +244,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--workers", type=int, default=None, help="local processes (default: number of cores)")
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     st.add_argument("--dry-run", action="store_true", help="list the runs, do not train")
+    st.add_argument(
+        "--rerun-changed",
+        action="store_true",
+        help="redo finished runs whose config.json differs from the grid's (default: refuse)",
+    )
     st.set_defaults(func=_study)
 
     rp = sub.add_parser("report", help="figures, tables, statistics and claim verdicts from a study directory")
@@ -268,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("qbins: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:  # e.g. a full disk: files are written atomically, so a rerun resumes
+        print(f"qbins: error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

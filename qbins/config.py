@@ -8,7 +8,9 @@ is resolved in layers: field defaults < agent defaults < task preset < user over
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args, get_origin
@@ -42,6 +44,9 @@ class Config:
     device: str = _f("cpu", "torch device: cpu, cuda, cuda:0, ...")
     precision: Precision = _f("fp32", "matmul precision of the update: fp32, bf16 (autocast; experimental)")
     compile: bool = _f(False, "run the whole update as one torch.compile'd pure function")
+    checkpoint_every: int = _f(
+        10_000, "save everything needed to resume the run every N steps, at the next episode end (0: never)"
+    )
     threads: int = _f(0, "torch intra-op threads (0: torch's default; 1 per process when several run)")
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
     actor_lr: float = _f(3e-4, "actor Adam learning rate (Table 2)")
@@ -67,9 +72,16 @@ class Config:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, check_type(f.name, getattr(self, f.name)))
+        for f in dataclasses.fields(self):
             allowed = _literal_values(f.name)
             if allowed and getattr(self, f.name) not in allowed:
                 raise QbinsError(f"{f.name}={getattr(self, f.name)!r} is invalid: allowed {', '.join(allowed)}")
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise QbinsError(f"{f.name}={value} is invalid: must be a finite number")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise QbinsError(f"seed={self.seed} is invalid: allowed 0 <= seed <= {MAX_SEED} (2**32 - 1)")
         positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics"]
         for name in positive:
             if getattr(self, name) <= 0:
@@ -77,6 +89,8 @@ class Config:
         for name in ["steps", "episodes", "warmup_steps", "eval_every", "test_episodes", "q_episodes", "threads"]:
             if getattr(self, name) < 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
+        if self.checkpoint_every < 0:
+            raise QbinsError(f"checkpoint_every={self.checkpoint_every} is invalid: must be >= 0 (0: no checkpoints)")
         if self.num_atoms < 2:
             raise QbinsError(f"num_atoms={self.num_atoms} is invalid: need at least 2")
         if not self.v_min < self.v_max:
@@ -95,6 +109,7 @@ class Config:
             raise QbinsError(f"hidden={self.hidden} is invalid: need one or more positive sizes")
         if self.buffer_size < self.batch_size:
             raise QbinsError(f"buffer_size={self.buffer_size} is smaller than batch_size={self.batch_size}")
+        check_device_name(self.device)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -103,21 +118,85 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
+        if not isinstance(d, dict):
+            raise QbinsError(f"a config must be a JSON object of KEY: VALUE, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise QbinsError(f"unknown config keys {unknown}: allowed {', '.join(sorted(known))}")
-        d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
-        return cls(**d)
+        return cls(**d)  # __post_init__ type-checks every value like --set does
 
     def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
 
+MAX_SEED = 2**32 - 1
+
+
+@functools.cache
 def _hints() -> dict[str, Any]:
     return typing.get_type_hints(Config)
+
+
+def _type_name(t: Any) -> str:
+    if get_origin(t) is Literal:
+        return "one of " + ", ".join(get_args(t))
+    if t == tuple[int, ...]:
+        return "a list of integers"
+    if t == (float | None):
+        return "a number or null"
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(t, str(t))
+
+
+def check_type(key: str, value: Any) -> Any:
+    """``value`` as field ``key``'s type (ints are accepted where floats are; lists where tuples
+    are); anything else raises QbinsError naming the key, the value and the type allowed. JSON
+    strings are never coerced: ``"compile": "false"`` is an error, not a truthy string."""
+    t = _hints()[key]
+    ok = None
+    if get_origin(t) is Literal or t is str:
+        ok = value if isinstance(value, str) else None
+    elif t is bool:
+        ok = value if isinstance(value, bool) else None
+    elif t is int:
+        ok = value if isinstance(value, int) and not isinstance(value, bool) else None
+    elif t is float or t == (float | None):
+        if value is None and t is not float:
+            return None
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            ok = float(value)
+    elif t == tuple[int, ...]:
+        if isinstance(value, list | tuple) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            ok = tuple(value)
+    if ok is None:
+        raise QbinsError(f"{key}={value!r} is invalid: expected {_type_name(t)}")
+    return ok
+
+
+def check_device_name(device: str) -> None:
+    """Raise QbinsError unless ``device`` is a torch device string (cpu, cuda, cuda:1, mps, ...)."""
+    import torch
+
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise QbinsError(f"device={device!r} is invalid: allowed a torch device such as cpu, cuda, cuda:0") from None
+
+
+def check_device_available(device: str) -> None:
+    """Raise QbinsError unless ``device`` exists on this machine."""
+    import torch
+
+    d = torch.device(device)
+    if d.type == "cuda":
+        if not torch.cuda.is_available():
+            raise QbinsError(f"device={device!r} is not available: this torch has no usable CUDA GPU; use cpu")
+        if d.index is not None and d.index >= torch.cuda.device_count():
+            raise QbinsError(f"device={device!r} is not available: {torch.cuda.device_count()} CUDA device(s) here")
+    elif d.type == "mps" and not torch.backends.mps.is_available():
+        raise QbinsError(f"device={device!r} is not available here; use cpu")
+    elif d.type not in ("cpu", "cuda", "mps"):
+        raise QbinsError(f"device={device!r} is not supported: allowed cpu, cuda[:N], mps")
 
 
 def _literal_values(name: str) -> tuple[str, ...]:
@@ -155,9 +234,8 @@ def parse_value(key: str, text: str) -> Any:
                 raise ValueError
             return int(f)
         return t(text)
-    except ValueError:
-        name = getattr(t, "__name__", str(t))
-        raise QbinsError(f"{key}={text!r} is invalid: expected {name}") from None
+    except (ValueError, OverflowError):
+        raise QbinsError(f"{key}={text!r} is invalid: expected {_type_name(t)}") from None
 
 
 def parse_sets(items: list[str] | None) -> dict[str, Any]:
@@ -197,6 +275,9 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
 
     spec = get_agent_spec(agent)
     env = canonical_env_id(env)
+    for key, chosen in (("agent", agent), ("env", env)):
+        if key in (overrides or {}) and overrides[key] != chosen:
+            raise QbinsError(f"{key}={overrides[key]!r} cannot be overridden: choose it with --{key} (here {chosen!r})")
     values: dict[str, Any] = {"agent": agent, "env": env}
     values.update(spec.defaults)
     values.update(PRESETS.get(env, {}))
@@ -206,5 +287,13 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
 
 
 def load_config(path: str) -> Config:
-    with open(path) as fh:
-        return Config.from_dict(json.load(fh))
+    """Read a ``config.json``; an unreadable or invalid file raises QbinsError naming it."""
+    try:
+        with open(path) as fh:
+            d = json.load(fh)
+    except (OSError, ValueError) as e:
+        raise QbinsError(f"cannot read config {str(path)!r}: {e}") from None
+    try:
+        return Config.from_dict(d)
+    except QbinsError as e:
+        raise QbinsError(f"{str(path)!r}: {e}") from None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import warnings
 
 import gymnasium as gym
@@ -23,12 +24,23 @@ def canonical_env_id(env_id: str) -> str:
 
 
 def check_env_id(env_id: str) -> None:
-    """Raise QbinsError unless ``env_id`` is a registered Gymnasium id."""
-    if env_id not in gym.registry:
+    """Raise QbinsError unless ``gym.make`` can find ``env_id``: a registered id, or
+    ``module:EnvId`` where importing ``module`` registers ``EnvId`` (as ``gym.make`` accepts)."""
+    if not isinstance(env_id, str) or not env_id:
+        raise QbinsError(f"env id {env_id!r} is invalid: expected a Gymnasium id such as {PAPER_TASKS[0]}")
+    if env_id in gym.registry:
+        return
+    module, _, name = env_id.rpartition(":")
+    try:
+        if module:  # gym.make("module:EnvId") imports module, which registers EnvId
+            importlib.import_module(module)
+        gym.spec(name)
+    except (gym.error.Error, ImportError, ValueError, AssertionError) as e:
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise QbinsError(
-            f"unknown env id {env_id!r}: allowed any registered Gymnasium id with a Box action space, "
-            f"e.g. {', '.join(PAPER_TASKS)}"
-        )
+            f"unknown env id {env_id!r} ({reason}): allowed any Gymnasium id with a Box action space that "
+            f"gym.make accepts, e.g. {', '.join(PAPER_TASKS)} or my_module:MyEnv-v0"
+        ) from None
 
 
 def make_env(env_id: str, seed: int | None = None) -> gym.Env:
@@ -37,8 +49,10 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     check_env_id(env_id)
     try:
         env = gym.make(env_id)
-    except gym.error.Error as e:  # e.g. missing extra dependency
-        raise QbinsError(f"cannot make env {env_id!r}: {e}") from None
+    except (gym.error.Error, ImportError) as e:  # e.g. missing extra dependency
+        raise QbinsError(
+            f"cannot make env {env_id!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
+        ) from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         env.close()

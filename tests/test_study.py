@@ -41,8 +41,10 @@ def test_presets_expand():
         "BipedalWalker-v3",
     }
     assert paper[0].config().test_episodes == 100
-    lunar = next(s for s in paper if s.env == "LunarLanderContinuous-v3")
-    assert lunar.config().steps == 500_000  # the task's own budget
+    lunar = next(s for s in paper if s.env == "LunarLanderContinuous-v3").config()
+    assert (lunar.episodes, lunar.warmup_steps) == (100, 1_000)  # the paper's N = 100 training episodes
+    zoo = next(s for s in expand(preset="zoo") if s.env == "LunarLanderContinuous-v3").config()
+    assert (zoo.episodes, zoo.steps) == (0, 500_000)  # RL Zoo's step budget
     assert expand(preset="smoke")[0].config().steps == 2_000
 
 
@@ -150,9 +152,11 @@ def study_cmd(out, agents, seeds, workers, sets):
 
 
 def test_cli_failed_run_exit_code(tmp_path):
-    cmd = study_cmd(tmp_path, ["ce"], "1", 1, {**TINY, "device": "nodevice"})
+    cmd = study_cmd(tmp_path, ["ce"], "1-2", 1, TINY)
+    cmd[cmd.index("Pendulum-v1")] = "tests.faulty_envs:CrashPendulum-v0"
     p = subprocess.run(cmd, capture_output=True, text=True)
-    assert p.returncode == 1 and "Pendulum-v1/ce/seed_1" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 1 and "CrashPendulum-v0/ce/seed_2" in p.stderr and "Traceback" not in p.stderr
+    assert "seed_1" not in p.stderr.split("failed")[-1]
 
 
 def test_sigkill_mid_study_then_resume(tmp_path):

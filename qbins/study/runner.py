@@ -1,20 +1,34 @@
 """Run a study's grid: skip finished runs, record failures, keep ``OUT/results.csv`` current.
 
-A run is finished when its ``summary.json`` is valid (it is written last, atomically). Any
-other run directory is a leftover of a killed or failed run and is started again from scratch.
+What a study guarantees:
+- A run is finished when its ``summary.json`` is valid (written last, atomically) *and* its
+  ``config.json`` equals the config the grid asks for now (a key added to qbins later counts as
+  its default). A finished run with other settings is refused with one line naming the run and
+  the key, before anything is touched, unless ``rerun_changed`` (``--rerun-changed``) redoes it.
+- A killed run continues from its last periodic checkpoint (``resume.pt``) when its settings
+  match; otherwise it starts again from scratch. A run that raises, diverges (non-finite values)
+  or whose worker dies (e.g. SIGKILL) is recorded as failed (``error.json``, with the reason and
+  the signal), the other runs go on, and a rerun retries only those.
+- Each local run is its own process, which dies with the study (``PR_SET_PDEATHSIG`` on Linux,
+  a parent watchdog elsewhere). ``OUT/study.lock`` keeps a second study out of a directory in use.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import multiprocessing as mp
+import os
 import shutil
+import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Iterable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
+from multiprocessing.connection import wait as mp_wait
 from pathlib import Path
 from typing import Any
 
@@ -49,25 +63,116 @@ def is_done(path: Path) -> bool:
     return isinstance(summary, dict) and all(k in summary for k in REQUIRED)
 
 
+def _normal(v: Any) -> Any:
+    return json.loads(json.dumps(io.finite(v)))
+
+
+def effective_config(spec: RunSpec):
+    """The config a run of the grid trains with (one torch thread per study worker)."""
+    cfg = spec.config()
+    return cfg.replace(threads=1) if cfg.threads == 0 else cfg
+
+
+def config_difference(stored: dict[str, Any], wanted) -> tuple[str, Any, Any] | None:
+    """First (key, stored value, wanted value) where a stored config.json differs from ``wanted``;
+    None when they agree. A key missing from ``stored`` (added to qbins later) counts as its default."""
+    defaults = {f.name: f.default for f in fields(type(wanted))}
+    want = _normal(wanted.to_dict())
+    for key, value in want.items():
+        have = _normal(stored[key]) if key in stored else _normal(defaults[key])
+        if have != value:
+            return key, have, value
+    return None
+
+
+def _stored_config(path: Path) -> dict[str, Any] | None:
+    try:
+        d = json.loads((path / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return d if isinstance(d, dict) else None
+
+
+def _failure(e: BaseException) -> str:
+    from qbins.loop import DivergedError
+
+    return "diverged" if isinstance(e, DivergedError) else "error"
+
+
 def run_one(spec: RunSpec, out: str) -> dict[str, Any]:
     """Train one run of the grid into its directory; never raises (errors are recorded)."""
-    from qbins.loop import train
+    from qbins.loop import RESUME_FILE, train
 
     path = spec.path(out)
-    if is_done(path):
-        return {"status": "ok", **json.loads((path / "summary.json").read_text())}
-    if path.exists():
-        shutil.rmtree(path)  # leftover of a killed or failed run: restart from scratch
     try:
-        cfg = spec.config()
-        if cfg.threads == 0:
-            cfg = cfg.replace(threads=1)  # one torch thread per study worker: runs don't fight
+        cfg = effective_config(spec)
+        if is_done(path) and config_difference(_stored_config(path) or {}, cfg) is None:
+            return {"status": "ok", **json.loads((path / "summary.json").read_text())}
+        stored = _stored_config(path)
+        if (path / RESUME_FILE).is_file() and stored is not None and config_difference(stored, cfg) is None:
+            (path / "error.json").unlink(missing_ok=True)
+            try:
+                summary, _ = train(cfg, path, progress=False, resume=True)
+                return {"status": "ok", "resumed": True, **summary}
+            except QbinsError as e:  # an unreadable checkpoint: start again
+                if "cannot load" not in str(e) and "cannot resume" not in str(e):
+                    raise
+        if path.exists():
+            shutil.rmtree(path)  # leftover of a killed or failed run: restart from scratch
         summary, _ = train(cfg, path, progress=False)
         return {"status": "ok", **summary}
     except Exception as e:  # one failing run must not stop the others
-        err = {"status": "failed", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
-        io.write_json(path / "error.json", err)
+        err = {
+            "status": "failed",
+            "failure": _failure(e),
+            "error": f"{type(e).__name__}: {e}",
+            "traceback": traceback.format_exc(),
+        }
+        try:
+            io.write_json(path / "error.json", err)
+        except OSError:  # e.g. a full disk: the parent records it in results.csv
+            pass
         return err
+
+
+def _die_with_parent(parent: int) -> None:
+    """End this worker when the study process dies, however it dies (SIGKILL included)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) != 0:  # PR_SET_PDEATHSIG
+            raise OSError
+    except (OSError, AttributeError):  # not Linux: watch the parent from a thread
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.5)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _worker(spec: RunSpec, out: str, conn, parent: int) -> None:
+    _die_with_parent(parent)
+    conn.send(run_one(spec, out))
+    conn.close()
+
+
+def _killed(spec: RunSpec, out: Path, exitcode: int | None) -> dict[str, Any]:
+    """Record a worker that died without a result (e.g. SIGKILL, out of memory)."""
+    if exitcode is not None and exitcode < 0:
+        how = f"killed by signal {signal.Signals(-exitcode).name}"
+    else:
+        how = f"exited with code {exitcode} without a result"
+    err = {"status": "failed", "failure": "killed", "error": f"worker died: {how}", "exitcode": exitcode}
+    try:
+        io.write_json(spec.path(out) / "error.json", err)
+    except OSError:
+        pass
+    return err
 
 
 @dataclass
@@ -168,21 +273,44 @@ def _write_study_json(out: Path, specs: list[RunSpec], executor: str) -> None:
 
 
 def _local(todo: list[RunSpec], out: Path, workers: int):
-    """Yield (spec, result, running) with at most ``workers`` runs in flight (spawned processes)."""
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        queue, running = list(todo), {}
-        while queue or running:
-            while queue and len(running) < workers:
-                spec = queue.pop(0)
-                running[pool.submit(run_one, spec, str(out))] = spec
-            yield None, None, list(running.values())
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            finished = [(running.pop(fut), fut.result()) for fut in done]
-            while queue and len(running) < workers:  # top up first, so the display shows what runs now
-                spec = queue.pop(0)
-                running[pool.submit(run_one, spec, str(out))] = spec
+    """Yield (spec, result, running) with at most ``workers`` runs in flight, one spawned process per
+    run: a worker that dies takes only its own run with it."""
+    ctx = mp.get_context("spawn")
+    queue, running = list(todo), {}  # sentinel -> (process, connection, spec)
+
+    def start() -> None:
+        while queue and len(running) < workers:
+            spec = queue.pop(0)
+            recv, send = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_worker, args=(spec, str(out), send, os.getpid()), daemon=True)
+            proc.start()
+            send.close()
+            running[proc.sentinel] = (proc, recv, spec)
+
+    try:
+        start()
+        yield None, None, [r[2] for r in running.values()]
+        while running:
+            ready = mp_wait([*running, *(r[1] for r in running.values())])
+            finished = []
+            for sentinel, (proc, recv, spec) in list(running.items()):
+                if sentinel not in ready and recv not in ready:
+                    continue
+                try:
+                    result = recv.recv() if recv.poll() else None
+                except (EOFError, OSError):
+                    result = None
+                proc.join()
+                recv.close()
+                del running[sentinel]
+                finished.append((spec, result if result is not None else _killed(spec, out, proc.exitcode)))
+            start()  # top up first, so the display shows what runs now
             for spec, result in finished:
-                yield spec, result, list(running.values())
+                yield spec, result, [r[2] for r in running.values()]
+    finally:
+        for proc, _recv, _ in running.values():  # interrupted: no run outlives its study
+            proc.kill()
+            proc.join()
 
 
 def _ray(todo: list[RunSpec], out: Path, workers: int, address: str | None):
@@ -207,6 +335,55 @@ def _ray(todo: list[RunSpec], out: Path, workers: int, address: str | None):
             ray.shutdown()
 
 
+@contextlib.contextmanager
+def study_lock(out: Path):
+    """Hold ``out/study.lock`` while a study runs in ``out``; a second study there is refused."""
+    fh = open(out / "study.lock", "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        pid = fh.read().strip() or "?"
+        fh.close()
+        raise QbinsError(
+            f"study directory {str(out)!r} is in use by another qbins study (pid {pid}): wait for it, or stop it"
+        ) from None
+    try:
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        fh.close()
+
+
+def check_settings(specs: list[RunSpec], out: Path, rerun_changed: bool) -> list[RunSpec]:
+    """Runs in ``out`` (finished, or with a resume checkpoint) whose config.json differs from the grid's.
+
+    Raises QbinsError naming the first such run and key unless ``rerun_changed``; then returns them."""
+    from qbins.loop import RESUME_FILE
+
+    changed = []
+    for spec in specs:
+        path = spec.path(out)
+        if not (is_done(path) or (path / RESUME_FILE).is_file()):
+            continue
+        stored = _stored_config(path)
+        diff = config_difference(stored or {}, effective_config(spec)) if stored is not None else ("config.json",) * 3
+        if diff is None:
+            continue
+        if not rerun_changed:
+            key, have, want = diff
+            raise QbinsError(
+                f"{spec.name} was run with {key}={have!r} but the grid asks {key}={want!r}: pass --rerun-changed "
+                f"to redo such runs, or choose another --out"
+            )
+        changed.append(spec)
+    return changed
+
+
 def run_study(
     specs: list[RunSpec],
     out: str | Path,
@@ -214,15 +391,28 @@ def run_study(
     workers: int | None = None,
     address: str | None = None,
     progress: bool | None = None,
+    rerun_changed: bool = False,
 ) -> StudyResult:
-    """Run every spec not yet finished; write ``out/study.json`` and ``out/results.csv``."""
+    """Run every spec not yet finished; write ``out/study.json`` and ``out/results.csv``.
+
+    Finished runs made with other settings are refused (QbinsError) unless ``rerun_changed``."""
     if executor not in EXECUTORS:
         raise QbinsError(f"unknown executor {executor!r}: allowed {', '.join(EXECUTORS)}")
     workers = workers or mp.cpu_count()
     if workers < 1:
         raise QbinsError(f"--workers {workers} is invalid: must be a positive integer")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise QbinsError(f"study directory {str(out)!r} is a file: give a directory")
+    changed = check_settings(specs, out, rerun_changed) if out.is_dir() else []
     out.mkdir(parents=True, exist_ok=True)
+    with study_lock(out):
+        for spec in changed:
+            shutil.rmtree(spec.path(out))
+        return _run_locked(specs, out, executor, workers, address, progress)
+
+
+def _run_locked(specs, out: Path, executor: str, workers: int, address, progress) -> StudyResult:
     _write_study_json(out, specs, executor)
     previous = _previous_index(out, specs)
     rows: dict[str, dict[str, Any]] = {}
