@@ -57,7 +57,7 @@ class Run:
         return evaluate_agent(self.agent, self.config.env, episodes, seed)
 
 
-def make_config(agent: str = "ce", env: str = "Pendulum-v1", **overrides: Any) -> Config:
+def make_config(agent: str = "ce", env: str = "Pendulum-v1", /, **overrides: Any) -> Config:
     """Resolved config: field defaults < agent defaults < task preset (Table 2) < ``overrides``."""
     return resolve(agent, env, overrides)
 

@@ -338,6 +338,14 @@ def train(
             buffer.end_episode(bool(terminated))
             state.last_return = ep_return
             sums, counts = {}, defaultdict(int)
+        # evaluate (its own env, seeded: it consumes none of the training RNGs)
+        if cfg.eval_every and step % cfg.eval_every == 0:
+            t0 = time.perf_counter()
+            r = run_episodes(agent, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET + step)
+            clock.eval_s += time.perf_counter() - t0
+            log("eval", step, state.episode, state.train_time_s, {"return_mean": r.mean(), "return_std": r.std()})
+        # checkpoint at an episode end (before the next reset, so the env's RNG is all its state), reset
+        if terminated or truncated:
             if out is not None and cfg.checkpoint_every and step - state.last_checkpoint >= cfg.checkpoint_every:
                 state.last_checkpoint = step
                 _save_resume(out, cfg, state, clock, agent, buffer, env, sampler)
@@ -346,12 +354,6 @@ def train(
             agent.reset_noise()
             ep_return, ep_len = 0.0, 0
             ep_start = clock.now()
-        # evaluate
-        if cfg.eval_every and step % cfg.eval_every == 0:
-            t0 = time.perf_counter()
-            r = run_episodes(agent, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET + step)
-            clock.eval_s += time.perf_counter() - t0
-            log("eval", step, state.episode, state.train_time_s, {"return_mean": r.mean(), "return_std": r.std()})
         bar.update(step, state.last_return)
     bar.close()
     if ep_len:

@@ -155,6 +155,22 @@ def table3(study: Study) -> pd.DataFrame:
     return t
 
 
+def seed_accounting(study: Study) -> pd.DataFrame:
+    """Per (task, agent): runs finished, failed (raised or worker died) and diverged (non-finite values)."""
+    frames = [study.runs.assign(_kind="finished")]
+    if len(study.failed):
+        kind = study.failed.get("failure", pd.Series("error", index=study.failed.index)).fillna("error")
+        frames.append(study.failed.assign(_kind=np.where(kind == "diverged", "diverged", "failed")))
+    allruns = pd.concat(frames, ignore_index=True)
+    t = allruns.groupby(["env", "label", "_kind"], sort=False).seed.nunique().unstack(fill_value=0)
+    for k in ("finished", "failed", "diverged"):
+        if k not in t:
+            t[k] = 0
+    t = t[["finished", "failed", "diverged"]].reset_index().rename(columns={"label": "agent"})
+    t.columns.name = None
+    return t
+
+
 def tests_table(study: Study) -> pd.DataFrame:
     rows = []
     r = study.runs
@@ -169,7 +185,6 @@ def tests_table(study: Study) -> pd.DataFrame:
                     ("paired t", stats.paired_test(ga.loc[common].eval_return_mean, gb.loc[common].eval_return_mean)),
                     ("Welch t", stats.welch_test(ga.eval_return_mean, gb.eval_return_mean)),
                 ]:
-                    sig = stats.significant(res)
                     rows.append(
                         {
                             "env": env,
@@ -180,11 +195,7 @@ def tests_table(study: Study) -> pd.DataFrame:
                             "t": res["t"],
                             "p": res["p"],
                             "effect size": res["effect"],
-                            "significant (p<0.05)": {
-                                None: f"not called (< {stats.MIN_SEEDS_FOR_SIGNIFICANCE} seeds)",
-                                True: "yes",
-                                False: "no",
-                            }[sig],
+                            "significant (p<0.05)": stats.verdict_text(res),
                         }
                     )
     return pd.DataFrame(rows)
@@ -420,6 +431,7 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
         "final_return": final_returns(study),
         "statistical_tests": tests_table(study),
         "claims": claims(study),
+        "seed_accounting": seed_accounting(study),
     }
     for name, df in tables.items():
         io.write_csv(tabdir / f"{name}.csv", df)
@@ -462,8 +474,18 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
         Block("h2", "Table 2: hyperparameters used (read from the runs' configs)"),
         Block("table", tables["table2_hyperparameters"]),
     ]
+    blocks += [
+        Block("h2", "Seeds per task and agent: finished, failed, diverged"),
+        Block(
+            "table",
+            tables["seed_accounting"],
+            "every run the study asked for; no statistic above drops a seed silently: failed and diverged "
+            "seeds have no final return and are counted here",
+        ),
+    ]
     if len(study.failed):
-        blocks += [Block("h2", "Failed runs"), Block("table", study.failed[["run", "error"]])]
+        cols = [c for c in ("run", "failure", "error") if c in study.failed.columns]
+        blocks += [Block("h2", "Failed runs"), Block("table", study.failed[cols])]
     cmd = "qbins report " + str(study.path)
     blocks += [
         Block("h2", "How this was run"),

@@ -15,11 +15,13 @@ def iqm(x) -> float:
 
 
 def bootstrap_ci(x, statistic=np.mean, level: float = 0.95, seed: int = 0, n: int = 2000) -> tuple[float, float]:
-    """Percentile bootstrap CI of ``statistic`` over seeds (nan for fewer than 2 values)."""
+    """Percentile bootstrap CI of ``statistic`` over seeds: (nan, nan) for fewer than 2 values or
+    any NaN value (a CI of one seed says nothing); a zero-width interval when all values are equal."""
     x = np.asarray(x, dtype=float)
-    if x.size < 2 or np.all(x == x[0]):
-        v = float(x[0]) if x.size else float("nan")
-        return (v, v) if x.size else (float("nan"), float("nan"))
+    if x.size < 2 or not np.all(np.isfinite(x)):
+        return float("nan"), float("nan")
+    if np.all(x == x[0]):
+        return float(x[0]), float(x[0])
     res = stats.bootstrap(
         (x,),
         statistic,
@@ -44,26 +46,52 @@ def describe(x) -> dict[str, float]:
     }
 
 
-def paired_test(a, b) -> dict[str, float]:
-    """Paired t-test over seeds (seed k of A with seed k of B); effect size d_z = mean(diff)/sd(diff)."""
+def _untestable(n: int, reason: str) -> dict[str, float | str]:
+    return {"n": n, "t": float("nan"), "p": float("nan"), "effect": float("nan"), "reason": reason}
+
+
+def paired_test(a, b) -> dict[str, float | str]:
+    """Paired t-test over seeds (seed k of A with seed k of B); effect size d_z = mean(diff)/sd(diff).
+
+    ``reason`` says why there is no p-value ('' when there is one). A constant non-zero
+    difference gives p = 0 and infinite t and d_z, as SciPy does; all-zero differences give none."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     d = a - b
-    if d.size < 2 or np.allclose(d, d[0]):
-        return {"n": int(d.size), "t": float("nan"), "p": float("nan"), "effect": float("nan")}
+    if not np.all(np.isfinite(d)):
+        return _untestable(int(d.size), f"{int((~np.isfinite(d)).sum())} seed(s) with a non-finite return")
+    if d.size < 2:
+        return _untestable(int(d.size), "fewer than 2 paired seeds")
+    if np.all(d == d[0]):
+        if d[0] == 0:
+            return _untestable(int(d.size), "identical returns on every seed")
+        inf = float(np.sign(d[0])) * float("inf")
+        return {"n": int(d.size), "t": inf, "p": 0.0, "effect": inf, "reason": ""}
     t, p = stats.ttest_rel(a, b)
-    return {"n": int(d.size), "t": float(t), "p": float(p), "effect": float(d.mean() / d.std(ddof=1))}
+    return {"n": int(d.size), "t": float(t), "p": float(p), "effect": float(d.mean() / d.std(ddof=1)), "reason": ""}
 
 
-def welch_test(a, b) -> dict[str, float]:
+def welch_test(a, b) -> dict[str, float | str]:
     """Welch's t-test; effect size Cohen's d with the pooled (average-variance) sd."""
     a, b = np.asarray(a, float), np.asarray(b, float)
+    n = int(min(a.size, b.size))
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return _untestable(n, "a seed with a non-finite return")
     if a.size < 2 or b.size < 2:
-        return {"n": int(min(a.size, b.size)), "t": float("nan"), "p": float("nan"), "effect": float("nan")}
+        return _untestable(n, "fewer than 2 seeds per agent")
     sd = np.sqrt((a.var(ddof=1) + b.var(ddof=1)) / 2)
     if sd == 0:
-        return {"n": int(min(a.size, b.size)), "t": float("nan"), "p": float("nan"), "effect": float("nan")}
+        return _untestable(n, "no variation over seeds")
     t, p = stats.ttest_ind(a, b, equal_var=False)
-    return {"n": int(min(a.size, b.size)), "t": float(t), "p": float(p), "effect": float((a.mean() - b.mean()) / sd)}
+    return {"n": n, "t": float(t), "p": float(p), "effect": float((a.mean() - b.mean()) / sd), "reason": ""}
+
+
+def verdict_text(test: dict, alpha: float = 0.05) -> str:
+    """'yes' / 'no' at ``alpha``, or 'not called (<the real reason>)'."""
+    if test.get("reason"):
+        return f"not called ({test['reason']})"
+    if test["n"] < MIN_SEEDS_FOR_SIGNIFICANCE:
+        return f"not called (< {MIN_SEEDS_FOR_SIGNIFICANCE} seeds)"
+    return "yes" if test["p"] < alpha else "no"
 
 
 def significant(test: dict[str, float], alpha: float = 0.05) -> bool | None:
