@@ -39,7 +39,8 @@ def project(
     "Q-value lower bound", applied before the clamp); clamp to [V_min, V_max];
     b = (Tz_i - V_min) / dz; mass p_i goes to floor(b) with weight (1 - frac(b)) and to
     floor(b) + 1 with weight frac(b). When b is an integer all the mass stays on that atom, so
-    mass is conserved exactly (the l == u case that loses mass in naive code cannot occur).
+    mass is conserved exactly (the l == u case that loses mass in naive code cannot occur); b
+    within a few ulps of an integer (float rounding of a target on an atom) counts as on it.
 
     Args:
         next_probs: (B, K) target-network probabilities at (s', a').
@@ -59,6 +60,11 @@ def project(
         tz = torch.maximum(tz, lower_bound.to(tz.dtype).unsqueeze(-1))
     tz = tz.clamp(v_min, v_max)
     b = (tz - v_min) / dz  # (B, K), in [0, K-1]
+    # A target on an atom can come out a few ulps off an integer (float32 V_max: 94.99999 for 95);
+    # snap it, or a sliver of its mass would leak to the neighbour below.
+    snap = 8 * torch.finfo(b.dtype).eps * (k - 1)
+    rounded = b.round()
+    b = torch.where((b - rounded).abs() <= snap, rounded, b)
     lower = b.floor().clamp(0, k - 1)
     frac = b - lower  # weight for the upper neighbour, in [0, 1)
     lower_idx = lower.long()
