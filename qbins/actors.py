@@ -16,9 +16,9 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 class DeterministicActor(nn.Module):
     """a = tanh(MLP(s)), in [-1, 1]^A."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden):
+    def __init__(self, obs_dim: int, act_dim: int, hidden, layer_norm: bool = False):
         super().__init__()
-        self.net = mlp(obs_dim, act_dim, hidden)
+        self.net = mlp(obs_dim, act_dim, hidden, layer_norm)
 
     def forward(self, obs: Tensor) -> Tensor:
         return torch.tanh(self.net(obs).float())
@@ -31,9 +31,10 @@ class SquashedGaussianActor(nn.Module):
     2 (log 2 - u - softplus(-2u)). log sigma is clamped to [-5, 2].
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden):
+    def __init__(self, obs_dim: int, act_dim: int, hidden, layer_norm: bool = False):
         super().__init__()
-        self.trunk = nn.Sequential(mlp(obs_dim, hidden[-1], hidden[:-1]), nn.ReLU())
+        norm = [nn.LayerNorm(hidden[-1])] if layer_norm else []
+        self.trunk = nn.Sequential(mlp(obs_dim, hidden[-1], hidden[:-1], layer_norm), *norm, nn.ReLU())
         self.mu = nn.Linear(hidden[-1], act_dim)
         self.log_std = nn.Linear(hidden[-1], act_dim)
 

@@ -21,6 +21,7 @@ import pandas as pd
 import torch
 
 from qbins import io
+from qbins.evaluation import cpu_model
 
 ENV = "Pendulum-v1"
 
@@ -60,11 +61,12 @@ def update_rate(agent_name: str, updates: int, batch: int = 256, **overrides) ->
     return updates / (time.perf_counter() - t0)
 
 
-def update_flops(agent_name: str, batch: int = 256) -> float:
+def update_flops(agent_name: str, batch: int = 256, **overrides) -> float:
     """FLOPs of one update (averaged over ``policy_delay`` updates), counted by torch."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    agent, buf = _filled_agent(agent_name, batch)
+    overrides.pop("compile", None)  # count the eager update's FLOPs (the compiled one does the same maths)
+    agent, buf = _filled_agent(agent_name, batch, **overrides)
     delay = agent.cfg.policy_delay
     with FlopCounterMode(display=False) as fc:
         for _ in range(delay):
@@ -73,17 +75,24 @@ def update_flops(agent_name: str, batch: int = 256) -> float:
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
-    """'ce+compile+bf16' -> ('ce', {'compile': True, 'precision': 'bf16'})."""
+    """'ce+compile+bf16+loss=hellinger' -> ('ce', {'compile': True, 'precision': 'bf16', 'loss': 'hellinger'})."""
     from qbins.agents import get_agent_spec
+    from qbins.config import parse_value
     from qbins.errors import QbinsError
 
     agent, *flags = text.split("+")
     get_agent_spec(agent)
     known = {"compile": ("compile", True), "bf16": ("precision", "bf16")}
+    out = {}
     for f in flags:
-        if f not in known:
-            raise QbinsError(f"bench variant {text!r}: unknown flag {f!r}; allowed {', '.join(known)}")
-    return agent, dict(known[f] for f in flags)
+        if "=" in f:
+            key, value = f.split("=", 1)
+            out[key] = parse_value(key, value)
+        elif f in known:
+            out[known[f][0]] = known[f][1]
+        else:
+            raise QbinsError(f"bench variant {text!r}: unknown flag {f!r}; allowed {', '.join(known)} or KEY=VALUE")
+    return agent, out
 
 
 def qbins_env_rate(agent_name: str, warmup: int, steps: int, **overrides) -> float:
@@ -159,6 +168,7 @@ def run_bench(
     updates: int = 300,
     threads: int = 0,
     out: str | Path | None = None,
+    peers: bool = True,
 ) -> pd.DataFrame:
     """Time every contender ``repeats`` times; returns (and writes) the table.
 
@@ -172,8 +182,9 @@ def run_bench(
     contenders = [
         (f"qbins {v}", lambda a=a, o=o: qbins_env_rate(a, warmup, steps, **o), (a, o)) for v, a, o in variants
     ]
-    contenders += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
-    contenders += [(f"sbx {x}", lambda x=x: sbx_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
+    if peers:
+        contenders += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
+        contenders += [(f"sbx {x}", lambda x=x: sbx_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
     for name, fn, agent in contenders:
         rates = []
         for _ in range(repeats):
@@ -194,7 +205,7 @@ def run_bench(
         }
         if agent is not None:
             ups = [update_rate(agent[0], updates, **agent[1]) for _ in range(repeats)]
-            flops = update_flops(agent[0])
+            flops = update_flops(agent[0], **agent[1])
             row.update(
                 updates_per_s=statistics.median(ups),
                 mflop_per_update=flops / 1e6,
@@ -208,7 +219,7 @@ def run_bench(
         table["x_sb3_sac"] = table.env_steps_per_s / ref.iloc[0]
     table.attrs = {
         "peak_gflops": peak,
-        "machine": f"{platform.platform()}, {torch.get_num_threads()} torch threads",
+        "machine": f"{cpu_model()}, {platform.platform()}, {torch.get_num_threads()} torch threads",
         "torch": torch.__version__,
         "steps": steps,
         "warmup": warmup,

@@ -179,6 +179,7 @@ def _bench(args: argparse.Namespace) -> int:
         repeats=args.repeats,
         threads=args.threads,
         out=args.out,
+        peers=not args.no_peers,
     )
     md = to_markdown(table, "qbins bench " + " ".join(sys.argv[2:]))
     print(md)
@@ -279,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=3)
     b.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     b.add_argument("--out", default="runs/bench", help="where bench.csv / bench.json go")
+    b.add_argument("--no-peers", action="store_true", help="time qbins variants only (no SB3 / sbx)")
     b.add_argument("--markdown", default=None, help="also write the table as Markdown (docs/performance.md)")
     b.set_defaults(func=_bench)
     return p

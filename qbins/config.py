@@ -21,6 +21,11 @@ LowerBound = Literal["none", "vmin", "episodic"]
 Exploration = Literal["gaussian", "ou"]
 Fusion = Literal["interpolated", "kalman"]
 Precision = Literal["fp32", "bf16"]
+Target = Literal["c51", "hl_gauss", "two_hot"]
+Loss = Literal["ce", "kl", "hellinger", "wasserstein"]
+TwinReduce = Literal["min", "mean"]
+CriticInit = Literal["default", "neutral"]
+Support = Literal["fixed", "auto"]
 
 
 def _f(default: Any, help: str) -> Any:
@@ -66,6 +71,23 @@ class Config:
     noise_clip: float = _f(0.5, "clip of the target smoothing noise")
     n_critics: int = _f(1, "ensemble size of the critic")
     fusion: Fusion = _f("interpolated", "CTD4 Kalman fusion: interpolated, kalman")
+    target: Target = _f(
+        "c51",
+        "categorical critic's target: c51 (project r + gamma z, Alg. 1), hl_gauss or two_hot (of r + gamma E[Z'])",
+    )
+    loss: Loss = _f("ce", "categorical critic's loss: ce, kl (same gradient as ce), hellinger, wasserstein")
+    hl_gauss_sigma: float = _f(0.75, "HL-Gauss sigma as a ratio of the bin width dz (Stop Regressing: 0.75)")
+    twin_reduce: TwinReduce = _f(
+        "min", "two categorical critics: min (target of the smaller-mean critic, per sample) or mean (of the two)"
+    )
+    critic_init: CriticInit = _f(
+        "default", "categorical output layer: default, or neutral (first prediction centred at critic_init_value)"
+    )
+    critic_init_value: float | None = _f(None, "centre of the neutral start (None: 0, clamped into the support)")
+    layer_norm: bool = _f(False, "LayerNorm before every hidden ReLU of every MLP (actor and critics)")
+    support: Support = _f(
+        "fixed", "categorical support: fixed ([v_min, v_max]) or auto (set from the warm-up's returns; see README)"
+    )
     alpha_lr: float = _f(3e-4, "SAC temperature learning rate")
     init_alpha: float = _f(1.0, "SAC initial temperature")
     target_entropy: float | None = _f(None, "SAC target entropy (None: -|A|)")
@@ -107,6 +129,10 @@ class Config:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise QbinsError(f"hidden={self.hidden} is invalid: need one or more positive sizes")
+        if not self.hl_gauss_sigma > 0:
+            raise QbinsError(f"hl_gauss_sigma={self.hl_gauss_sigma} is invalid: must be > 0 (a ratio of dz)")
+        if self.support == "auto" and self.warmup_steps == 0:
+            raise QbinsError("support=auto is invalid with warmup_steps=0: the support is set from the warm-up")
         if self.buffer_size < self.batch_size:
             raise QbinsError(f"buffer_size={self.buffer_size} is smaller than batch_size={self.batch_size}")
         check_device_name(self.device)

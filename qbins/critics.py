@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from qbins.errors import QbinsError
 from qbins.functional import categorical as cat
 from qbins.functional.gaussian import fuse, gaussian_kl
 from qbins.nets import EnsembleMLP
@@ -29,10 +30,16 @@ class ScalarCritic(nn.Module):
     """E scalar Q-networks (SAC, TD3): MSE to min_j Q_target_j, as in Fujimoto et al. 2018."""
 
     def __init__(
-        self, obs_dim: int, act_dim: int, hidden, members: int = 2, actor_reduce: Literal["first", "min"] = "first"
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden,
+        members: int = 2,
+        actor_reduce: Literal["first", "min"] = "first",
+        layer_norm: bool = False,
     ):
         super().__init__()
-        self.net = EnsembleMLP(members, obs_dim + act_dim, 1, hidden)
+        self.net = EnsembleMLP(members, obs_dim + act_dim, 1, hidden, layer_norm)
         self.actor_reduce = actor_reduce
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
@@ -56,36 +63,114 @@ class ScalarCritic(nn.Module):
 
 
 class CategoricalCritic(nn.Module):
-    """Classification critic (Kim 2025, Alg. 1): K logits over fixed atoms, CE or KL loss."""
+    """Classification critic: E members (1, or 2 for twin critics) of K logits over fixed atoms.
+
+    Targets (``target``): ``c51`` projects the Bellman-shifted next distribution r + gamma z
+    onto the atoms (Kim 2025, Alg. 1; Bellemare et al. 2017); ``two_hot`` / ``hl_gauss`` encode the
+    scalar TD target y = r + gamma (1 - d) E[Z'] ("Stop Regressing", Farebrother et al. 2024).
+    Losses (``loss``): ce, kl, hellinger, wasserstein (``qbins.functional.categorical``).
+    Twin members (``twin_reduce``): ``min`` takes, per sample, the next distribution of the member
+    whose expected value is smaller (FastTD3), and the actor maximises the smaller expectation;
+    ``mean`` averages the two distributions (BRC). Expectations run in float32 under autocast.
+    """
 
     def __init__(
-        self, obs_dim, act_dim, hidden, v_min: float, v_max: float, num_atoms: int, loss: Literal["ce", "kl"] = "ce"
+        self,
+        obs_dim,
+        act_dim,
+        hidden,
+        v_min: float,
+        v_max: float,
+        num_atoms: int,
+        loss: str = "ce",
+        target: str = "c51",
+        sigma_ratio: float = 0.75,
+        members: int = 1,
+        twin_reduce: str = "min",
+        layer_norm: bool = False,
     ):
         super().__init__()
-        self.net = EnsembleMLP(1, obs_dim + act_dim, num_atoms, hidden)
+        if members not in (1, 2):
+            raise QbinsError(f"n_critics={members} is invalid for a categorical critic: allowed 1, 2")
+        self.net = EnsembleMLP(members, obs_dim + act_dim, num_atoms, hidden, layer_norm)
         self.register_buffer("atoms", cat.support(v_min, v_max, num_atoms))
-        self.loss_fn = cat.cross_entropy if loss == "ce" else cat.kl_divergence
+        self.loss_name, self.target_kind, self.sigma_ratio = loss, target, sigma_ratio
+        self.members, self.twin_reduce = members, twin_reduce
+
+    def all_logits(self, obs: Tensor, act: Tensor) -> Tensor:
+        return self.net(torch.cat([obs, act], -1)).float()  # (E, B, K), float32 under bf16 autocast
+
+    def _combine(self, probs: Tensor) -> Tensor:
+        """(E, B, K) member distributions -> (B, K) combined one (twin min / mean)."""
+        if self.members == 1:
+            return probs[0]
+        if self.twin_reduce == "mean":
+            return probs.mean(0)
+        pick = (probs * self.atoms).sum(-1).argmin(0)  # (B,): the member with the smaller mean
+        return probs.gather(0, pick.view(1, -1, 1).expand(1, *probs.shape[1:]))[0]
+
+    def probs(self, obs: Tensor, act: Tensor) -> Tensor:
+        """The critic's combined distribution over the atoms, (B, K)."""
+        return self._combine(torch.softmax(self.all_logits(obs, act), -1))
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
-        return self.net(torch.cat([obs, act], -1))[0].float()  # (B, K) logits, float32 under bf16 autocast
+        """Log-probabilities of the combined distribution, (B, K) (the logits for one member)."""
+        logits = self.all_logits(obs, act)
+        return logits[0] if self.members == 1 else torch.log(self.probs(obs, act).clamp_min(1e-30))
 
     def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
-        return cat.expectation(self(obs, act), self.atoms)
+        q = cat.expectation(self.all_logits(obs, act), self.atoms)  # (E, B)
+        return q[0] if self.members == 1 else (q.min(0).values if self.twin_reduce == "min" else q.mean(0))
+
+    @property
+    def dz(self) -> Tensor:
+        return (self.atoms[-1] - self.atoms[0]) / (self.atoms.shape[0] - 1)
 
     @torch.no_grad()
     def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Tensor:
-        next_probs = torch.softmax(self(next_obs, next_act), -1)  # (B, K)
-        return cat.project(next_probs, reward, terminated, gamma, self.atoms, lower_bound)
+        next_probs = self.probs(next_obs, next_act)  # (B, K)
+        if self.target_kind == "c51":
+            return cat.project(next_probs, reward, terminated, gamma, self.atoms, lower_bound)
+        y = _bound(_bootstrap(reward, terminated, gamma, (next_probs * self.atoms).sum(-1)), lower_bound)  # (B,)
+        if self.target_kind == "two_hot":
+            return cat.two_hot(y, self.atoms)
+        return cat.hl_gauss(y, self.atoms, self.sigma_ratio * self.dz)
+
+    def _loss(self, logits: Tensor, target: Tensor) -> Tensor:
+        if self.loss_name == "ce":
+            return cat.cross_entropy(logits, target)
+        if self.loss_name == "kl":
+            return cat.kl_divergence(logits, target)
+        if self.loss_name == "hellinger":
+            return cat.hellinger(logits, target)
+        return cat.wasserstein(logits, target, self.atoms)
 
     def loss(self, obs, act, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        logits = self(obs, act)
-        probs = torch.softmax(logits.detach(), -1)
+        logits = self.all_logits(obs, act)  # (E, B, K)
+        probs = self._combine(torch.softmax(logits.detach(), -1))  # (B, K)
         metrics = {
-            "q_mean": (probs @ self.atoms).mean(),
-            "target_q_mean": (target @ self.atoms).mean(),
+            "q_mean": (probs * self.atoms).sum(-1).mean(),
+            "target_q_mean": (target * self.atoms).sum(-1).mean(),
             "edge_mass": (probs[:, 0] + probs[:, -1]).mean(),
         }
-        return self.loss_fn(logits, target).mean(), metrics
+        return self._loss(logits, target).mean(-1).sum(), metrics  # (E, B) -> sum over members of the means
+
+    @torch.no_grad()
+    def set_support(self, v_min: float, v_max: float) -> None:
+        """Move the atoms in place (the automatic support, set once after the warm-up)."""
+        self.atoms.copy_(cat.support(v_min, v_max, self.atoms.shape[0], device=self.atoms.device))
+
+    @torch.no_grad()
+    def init_neutral(self, value: float | None = None, shrink: bool = True) -> None:
+        """Start from a near-constant prediction centred at ``value`` (0 if None), clamped into the
+        support: the output layer's weights shrink 100-fold and its bias becomes the log of an
+        HL-Gauss distribution (sigma 0.75 dz) at that value, as a scalar critic starts near 0."""
+        centre = torch.tensor([0.0 if value is None else float(value)], device=self.atoms.device)
+        p = cat.hl_gauss(centre, self.atoms, 0.75 * self.dz)[0].clamp_min(1e-6)  # (K,)
+        last = self.net.layers[-1]
+        if shrink:
+            last.weight.mul_(0.01)
+        last.bias.copy_(torch.log(p / p.sum()).expand_as(last.bias))
 
 
 class GaussianCritic(nn.Module):
@@ -95,10 +180,10 @@ class GaussianCritic(nn.Module):
     (sigma = softplus(.) + 1e-6). Fusion: sequential Kalman (``qbins.functional.gaussian.fuse``).
     """
 
-    def __init__(self, obs_dim, act_dim, hidden, members: int = 3, fusion: str = "interpolated"):
+    def __init__(self, obs_dim, act_dim, hidden, members: int = 3, fusion: str = "interpolated", layer_norm=False):
         super().__init__()
         self.n = members
-        self.net = EnsembleMLP(2 * members, obs_dim + act_dim, 1, hidden)
+        self.net = EnsembleMLP(2 * members, obs_dim + act_dim, 1, hidden, layer_norm)
         self.fusion = fusion
 
     def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:

@@ -68,7 +68,7 @@ def q_accuracy(agent, env, episodes: int, seed: int, gamma: float) -> dict[str, 
         pred = agent.critic.q_value(s, act).double().cpu().numpy()
         out = {}
         if hasattr(agent.critic, "atoms"):
-            probs = torch.softmax(agent.critic(s, act), -1)
+            probs = agent.critic.probs(s, act)
             out["q_edge_mass"] = float((probs[:, 0] + probs[:, -1]).mean())
     err = pred - true
     return {
@@ -94,3 +94,17 @@ def loss_stability(values, name: str) -> dict[str, float]:
     x = np.asarray(values, dtype=np.float64)
     x = x[np.isfinite(x)]
     return {f"{name}_volatility": volatility(x), f"{name}_max_abs": float(np.abs(x).max()) if x.size else float("nan")}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; platform.processor() elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"

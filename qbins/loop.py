@@ -29,7 +29,8 @@ from qbins.buffer import ReplayBuffer
 from qbins.config import Config, check_device_available
 from qbins.envs import dims, make_env
 from qbins.errors import QbinsError
-from qbins.evaluation import loss_stability, q_accuracy, run_episodes
+from qbins.evaluation import cpu_model, loss_stability, q_accuracy, run_episodes
+from qbins.functional.categorical import auto_support
 
 EVAL_SEED_OFFSET = 10_000
 TEST_SEED_OFFSET = 1_000_000
@@ -153,6 +154,8 @@ class LoopState:
     compile_s_before: float = 0.0
     eval_s_before: float = 0.0
     learn_start_s: float | None = None  # loop seconds when the warm-up ended
+    warmup_rewards: list[float] = field(default_factory=list)  # for support=auto only
+    warmup_ends: list[int] = field(default_factory=list)  # index of each warm-up episode's last transition
     rows: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -313,6 +316,8 @@ def train(
         ep_return += float(reward)
         ep_len += 1
         obs = next_obs
+        if cfg.support == "auto" and step <= cfg.warmup_steps:
+            set_auto_support(state, agent, cfg, step, float(reward), terminated or truncated)
         if step == cfg.warmup_steps:
             state.learn_start_s = clock.now()
         # update
@@ -371,6 +376,20 @@ def train(
     return summary, agent
 
 
+def set_auto_support(state: LoopState, agent, cfg: Config, step: int, reward: float, ended: bool) -> None:
+    """Record the warm-up's rewards; at its last step, set the critic's support from them."""
+    state.warmup_rewards.append(reward)
+    if ended:
+        state.warmup_ends.append(step - 1)
+    if step == cfg.warmup_steps:
+        lo, hi = auto_support(state.warmup_rewards, state.warmup_ends, cfg.gamma)
+        agent.set_support(lo, hi)
+        for name, value in (("support_v_min", lo), ("support_v_max", hi)):
+            state.rows.append(
+                dict(split="train", step=step, episode=state.episode, wall_time_s=0.0, metric=name, value=value)
+            )
+
+
 def summarise(cfg: Config, state: LoopState, clock: _Clock, agent, eval_env) -> dict[str, Any]:
     """Final test, Q-value accuracy, loss stability and timings: the run's ``summary.json``."""
     wall_train = clock.now()
@@ -415,6 +434,8 @@ def summarise(cfg: Config, state: LoopState, clock: _Clock, agent, eval_env) -> 
         "compile_time_s": compile_time,
         **quality,
         "torch_version": torch.__version__,
+        "cpu": cpu_model(),
+        "torch_threads": torch.get_num_threads(),
     }
     if agent.n_updates == 0:
         msg = f"no gradient update happened: the run ended after {total_steps} steps, within the warm-up"

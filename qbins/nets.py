@@ -6,6 +6,7 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -25,14 +26,29 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
-class EnsembleMLP(nn.Module):
-    """E MLPs with ReLU hidden layers evaluated together: (B, I) or (E, B, I) -> (E, B, O)."""
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the features of each member, with per-member affine parameters: (E, B, H)."""
 
-    def __init__(self, members: int, in_features: int, out_features: int, hidden: Sequence[int]):
+    def __init__(self, members: int, features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(members, 1, features))
+        self.bias = nn.Parameter(torch.zeros(members, 1, features))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+
+
+class EnsembleMLP(nn.Module):
+    """E MLPs with ReLU hidden layers evaluated together: (B, I) or (E, B, I) -> (E, B, O).
+
+    ``layer_norm``: Linear -> LayerNorm -> ReLU in every hidden layer (as SimbaV2, BRC, FastTD3)."""
+
+    def __init__(self, members: int, in_features: int, out_features: int, hidden: Sequence[int], layer_norm=False):
         super().__init__()
         self.members = members
         sizes = [in_features, *hidden, out_features]
         self.layers = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.norms = nn.ModuleList(EnsembleLayerNorm(members, h) for h in hidden) if layer_norm else None
 
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() == 2:
@@ -40,16 +56,16 @@ class EnsembleMLP(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1:
-                x = torch.relu(x)
+                x = torch.relu(x if self.norms is None else self.norms[i](x))
         return x
 
 
-def mlp(in_features: int, out_features: int, hidden: Sequence[int]) -> nn.Sequential:
-    """Plain MLP with ReLU hidden layers."""
+def mlp(in_features: int, out_features: int, hidden: Sequence[int], layer_norm: bool = False) -> nn.Sequential:
+    """Plain MLP with ReLU hidden layers (Linear -> [LayerNorm] -> ReLU)."""
     sizes = [in_features, *hidden]
     layers: list[nn.Module] = []
     for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU()]
+        layers += [nn.Linear(a, b), *([nn.LayerNorm(b)] if layer_norm else []), nn.ReLU()]
     layers.append(nn.Linear(sizes[-1], out_features))
     return nn.Sequential(*layers)
 

@@ -58,3 +58,17 @@ if "CustomPendulum-v0" not in gym.registry:
     gym.register(
         id="CustomPendulum-v0", entry_point="gymnasium.envs.classic_control:PendulumEnv", max_episode_steps=200
     )
+
+
+class _Scaled(gym.RewardWrapper):
+    def reward(self, reward):
+        return 100.0 * reward
+
+
+# Pendulum with rewards x 100 (the automatic support must find its range without V_min/V_max)
+if "ScaledPendulum-v0" not in gym.registry:
+    gym.register(
+        id="ScaledPendulum-v0",
+        entry_point=lambda **kw: _Scaled(gym.make("Pendulum-v1", **kw).unwrapped),
+        max_episode_steps=200,
+    )

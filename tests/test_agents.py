@@ -88,6 +88,8 @@ def test_pendulum_parameter_counts():
         "td3": 134_658,
         "ctd4": 403_974,
         "ctd4_authors": 403_974,
+        "hlgauss": 80_179,
+        "ce_plus": 2 * 80_179 + 2 * 2 * (256 + 256),  # twin critics, each with two LayerNorms (scale, shift)
     }
     assert build_agent(qbins.make_config("ce", "Pendulum-v1"), OBS, ACT).params_actor() == 1_024 + 65_792 + 257
 

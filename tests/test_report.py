@@ -42,10 +42,10 @@ def fabricate(root, labels, seeds=range(1, 7)):
     """A study directory written by hand: ce is 70% faster per episode than sac, with known params."""
     rng = np.random.default_rng(0)
     facts = {
-        "ce": dict(t=0.3, params=147_252, ret=-150.0),
-        "kl": dict(t=0.3, params=147_252, ret=-150.0),
-        "sac": dict(t=1.0, params=202_000, ret=-300.0),
-        "ctd4": dict(t=1.1, params=471_047, ret=-400.0),
+        "ce": dict(t=0.3, params=147_252, ret=-150.0, sps=250.0, qsd=0.1),
+        "kl": dict(t=0.3, params=147_252, ret=-150.0, sps=250.0, qsd=0.1),
+        "sac": dict(t=1.0, params=202_000, ret=-300.0, sps=100.0, qsd=10.0),
+        "ctd4": dict(t=1.1, params=471_047, ret=-400.0, sps=80.0, qsd=5.0),
     }
     rows = []
     for lab in labels:
@@ -59,6 +59,7 @@ def fabricate(root, labels, seeds=range(1, 7)):
                 ret = rows[[r["label"] for r in rows].index("ce") + s - 1]["eval_return_mean"]
             m = [("train", 200 * e, e, f["t"] * e, "critic_loss", 1.0 + rng.normal()) for e in range(1, 6)]
             m += [("train", 200 * e, e, f["t"] * e, "episode_time_s", f["t"]) for e in range(1, 6)]
+            m += [("train", 200 * e, e, f["t"] * e, "q_mean", -100 + f["qsd"] * (-1) ** e) for e in range(1, 6)]
             m += [("eval", 1000, 5, 1.0, "return_mean", ret)]
             pd.DataFrame(m, columns=["split", "step", "episode", "wall_time_s", "metric", "value"]).to_csv(
                 d / "metrics.csv", index=False
@@ -81,6 +82,7 @@ def fabricate(root, labels, seeds=range(1, 7)):
                     critic_loss_volatility=1.0,
                     critic_loss_max_abs=3.0,
                     train_steps_per_s=100.0,
+                    learn_steps_per_s=f["sps"],
                 )
             )
     pd.DataFrame(rows).to_csv(root / "results.csv", index=False)
@@ -89,25 +91,36 @@ def fabricate(root, labels, seeds=range(1, 7)):
 def test_claims_on_a_synthetic_study_with_known_answers(tmp_path):
     fabricate(tmp_path, ["ce", "kl", "sac", "ctd4"])
     c = claims(load_study(tmp_path)).set_index("claim")
-    row = c.loc["CE needs 40-60% less training time per episode than SAC"]
-    assert row.measured == "70.0% less" and row.verdict == "reproduced"
+    row = c.loc["CE needs 40-60% less training time than SAC (per episode)"]
+    assert row.measured == "Pendulum-v1: 70.0% less" and row.verdict == "reproduced"
+    step = c.loc["CE needs 40-60% less training time than SAC (per step)"]  # 1/250 vs 1/100 s per step
+    assert step.measured == "Pendulum-v1: 60.0% less" and step.verdict == "reproduced"
+    ctd4 = c.loc["CE needs 40-60% less training time than CTD4 (per step)"]  # 1/250 vs 1/80: 68% less
+    assert ctd4.measured == "Pendulum-v1: 68.0% less"
     params = c.loc["CE has 75-77% fewer parameters than CTD4"]
-    assert params.measured.startswith("68.7% fewer") and params.verdict == "not reproduced"
-    same = c.loc["CE and KL behave differently (reported as two methods with different results)"]
+    assert params.measured.startswith("Pendulum-v1: 68.7% fewer") and params.verdict == "not reproduced"
+    same = c.loc["CE and KL behave differently (reported as two methods)"]
     assert same.verdict == "not reproduced"
-    sig = c.loc["CE final return significantly above SAC (paired t-test)"]
+    sig = c.loc["CE final return significantly above SAC (paired t-test, every task)"]
     assert sig.verdict == "reproduced"  # 6 seeds, -150 vs -300 with sd 5
+    raw = c.loc["CE has >95% lower loss volatility than SAC (raw critic loss)"]
+    assert raw.verdict == "not comparable"
+    qvol = c.loc["CE has >95% lower volatility than SAC (in value units)"]  # q_mean swings 0.2 vs 20 per episode
+    assert qvol.measured == "Pendulum-v1: 99.0% lower" and qvol.verdict == "reproduced"
+    assert "ce's runs" in c.loc["KL has >98% lower volatility than SAC (in value units)"].note
+    assert c.loc["Every method solves MountainCarContinuous (return >= 90)"].verdict == "not measurable at this scale"
     lunar = "KL (the proposed method) has the highest final return on LunarLander"
     assert c.loc[lunar].verdict == "not measurable at this scale"
     assert c.loc["SAC takes 0.8-1.2 s per training episode"].verdict == "reproduced"  # fabricated 1.0 s
     assert c.loc["CE takes 0.33-0.7 s per training episode"].verdict == "not reproduced"  # fabricated 0.3 s
-    assert c.loc["CE has about 11,000-13,000 parameters"].measured == "147,252"
+    assert c.loc["CE has about 11,000-13,000 parameters"].measured == "Pendulum-v1: 147,252"
 
 
 def test_too_few_seeds_are_not_called(tmp_path):
     fabricate(tmp_path, ["ce", "sac"], seeds=range(1, 4))
     c = claims(load_study(tmp_path)).set_index("claim")
-    assert c.loc["CE final return significantly above SAC (paired t-test)"].verdict == "not measurable at this scale"
+    verdict = c.loc["CE final return significantly above SAC (paired t-test, every task)"].verdict
+    assert verdict == "not measurable at this scale"
 
 
 def test_report_files_on_a_fabricated_study(tmp_path):
@@ -121,7 +134,15 @@ def test_report_files_on_a_fabricated_study(tmp_path):
         for ext in ("png", "svg"):
             f = tmp_path / "r" / "figures" / f"Pendulum-v1_{kind}.{ext}"
             assert f in figs and f.stat().st_size > 1000
-    for t in ["table2_hyperparameters", "table3_comparison", "final_return", "statistical_tests", "claims"]:
+    for t in [
+        "table2_hyperparameters",
+        "table3_comparison",
+        "final_return",
+        "statistical_tests",
+        "claims",
+        "time_per_step",
+        "seed_accounting",
+    ]:
         assert len(pd.read_csv(tmp_path / "r" / "tables" / f"{t}.csv")) > 0
     html = (tmp_path / "r" / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(kinds)
@@ -133,7 +154,7 @@ def test_report_on_real_study_runs(tmp_path):
     run_study(specs, tmp_path / "s", workers=2, progress=False)
     make_report(tmp_path / "s", tmp_path / "r")
     c = pd.read_csv(tmp_path / "r" / "tables" / "claims.csv")
-    assert "CE needs 40-60% less training time per episode than SAC" in set(c.claim)
+    assert "CE needs 40-60% less training time than SAC (per step)" in set(c.claim)
     assert (tmp_path / "r" / "figures" / "Pendulum-v1_learning_curve.png").stat().st_size > 1000
 
 
@@ -174,3 +195,26 @@ def test_html_renders_in_headless_chromium_with_every_image(tmp_path):
     )
     title = p.stdout.split("<title>")[1].split("</title>")[0]
     assert title == "5:5", title  # every embedded figure decoded and shown
+
+
+def test_mountaincar_solved_rule_and_new_claims_are_data():
+    from types import SimpleNamespace
+
+    from qbins.analysis.claims import Claim, evaluate
+
+    runs = pd.DataFrame(
+        {
+            "env": ["MountainCarContinuous-v0"] * 4,
+            "label": ["ce", "ce", "sac", "sac"],
+            "seed": [1, 2, 1, 2],
+            "eval_return_mean": [93.0, 95.0, -0.02, 92.0],
+        }
+    )
+    study = SimpleNamespace(runs=runs)
+    c = evaluate(study).set_index("claim")
+    row = c.loc["Every method solves MountainCarContinuous (return >= 90)"]
+    assert row.verdict == "not reproduced" and "sac: 1/2 seeds >= 90" in row.measured and "ce: 2/2" in row.measured
+    mine = Claim(
+        "CE solves MountainCar", "ours", "final return", "solves", dict(env="MountainCarContinuous-v0", threshold=90.0)
+    )
+    assert evaluate(SimpleNamespace(runs=runs[runs.label == "ce"]), [mine]).verdict.tolist() == ["reproduced"]

@@ -22,36 +22,61 @@ class AgentSpec:
     defaults: dict[str, Any] = field(default_factory=dict)
 
 
-def _classification(loss: str) -> Callable[[Config, int, int], Agent]:
-    def build(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-        critic = CategoricalCritic(obs_dim, act_dim, cfg.hidden, cfg.v_min, cfg.v_max, cfg.num_atoms, loss)
-        return DeterministicAgent(cfg, obs_dim, act_dim, critic)
-
-    return build
+def _classification(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
+    critic = CategoricalCritic(
+        obs_dim,
+        act_dim,
+        cfg.hidden,
+        cfg.v_min,
+        cfg.v_max,
+        cfg.num_atoms,
+        loss=cfg.loss,
+        target=cfg.target,
+        sigma_ratio=cfg.hl_gauss_sigma,
+        members=cfg.n_critics,
+        twin_reduce=cfg.twin_reduce,
+        layer_norm=cfg.layer_norm,
+    )
+    if cfg.critic_init == "neutral":
+        critic.init_neutral(cfg.critic_init_value)
+    return DeterministicAgent(cfg, obs_dim, act_dim, critic)
 
 
 def _td3(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, actor_reduce="first")
+    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, "first", cfg.layer_norm)
     return DeterministicAgent(cfg, obs_dim, act_dim, critic)
 
 
 def _ctd4(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    critic = GaussianCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, cfg.fusion)
+    critic = GaussianCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, cfg.fusion, layer_norm=cfg.layer_norm)
     return DeterministicAgent(cfg, obs_dim, act_dim, critic)
 
 
 def _sac(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, actor_reduce="min")
+    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, "min", cfg.layer_norm)
     return SACAgent(cfg, obs_dim, act_dim, critic)
 
 
 _DELAYED = dict(policy_delay=2, target_noise=0.2, noise_clip=0.5)
+_SINGLE = dict(n_critics=1, policy_delay=1, target_noise=0.0)
+# The recommended classification agent: see README "Agents" and docs/critic-ablation.md.
+RECOMMENDED = dict(
+    target="hl_gauss", n_critics=2, twin_reduce="min", critic_init="neutral", layer_norm=True, **_DELAYED
+)
 AGENTS: dict[str, AgentSpec] = {
-    "ce": AgentSpec(
-        "ce", "Kim 2025 (StopRegressing-CE)", _classification("ce"), dict(n_critics=1, policy_delay=1, target_noise=0.0)
+    "ce": AgentSpec("ce", "Kim 2025 (StopRegressing-CE)", _classification, dict(loss="ce", target="c51", **_SINGLE)),
+    "kl": AgentSpec("kl", "Kim 2025 (StopRegressing-KL)", _classification, dict(loss="kl", target="c51", **_SINGLE)),
+    "hlgauss": AgentSpec(
+        "hlgauss",
+        "Farebrother et al. 2024 (Stop Regressing, HL-Gauss)",
+        _classification,
+        dict(loss="ce", target="hl_gauss", **_SINGLE),
     ),
-    "kl": AgentSpec(
-        "kl", "Kim 2025 (StopRegressing-KL)", _classification("kl"), dict(n_critics=1, policy_delay=1, target_noise=0.0)
+    "ce_plus": AgentSpec(
+        "ce_plus",
+        "qbins: HL-Gauss + twin min + smoothing + neutral start + LayerNorm",
+        _classification,
+        dict(loss="ce", **RECOMMENDED),
     ),
     "sac": AgentSpec("sac", "Haarnoja et al. 2018 (SAC v2)", _sac, dict(n_critics=2, policy_delay=1, target_noise=0.0)),
     "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", _td3, dict(n_critics=2, **_DELAYED)),

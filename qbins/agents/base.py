@@ -20,12 +20,13 @@ def adam(params, lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
-def lower_bound_tensor(cfg: Config, batch: Batch) -> Tensor | None:
-    """Per-sample lower bound of the TD target (spec "Q-value lower bound")."""
+def lower_bound_tensor(cfg: Config, batch: Batch, v_min: Tensor | None = None) -> Tensor | None:
+    """Per-sample lower bound of the TD target (spec "Q-value lower bound"); ``v_min`` overrides
+    ``cfg.v_min`` (a categorical critic's lowest atom, which the automatic support moves)."""
     if cfg.lower_bound == "none":
         return None
     if cfg.lower_bound == "vmin":
-        return torch.full_like(batch.reward, cfg.v_min)
+        return torch.full_like(batch.reward, cfg.v_min) if v_min is None else v_min.expand_as(batch.reward)
     return batch.return_to_go  # -inf where the episode did not terminate
 
 
@@ -49,6 +50,10 @@ class Agent(nn.Module):
 
     def params_critic(self) -> int:
         return count_params(self.critic)
+
+    def set_support(self, v_min: float, v_max: float) -> None:
+        """Move a categorical critic's atoms (online and target): the automatic support."""
+        raise NotImplementedError(f"{type(self).__name__} has no categorical support")
 
     def reset_noise(self) -> None:
         """Called at the start of every training episode."""

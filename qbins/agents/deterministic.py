@@ -38,7 +38,7 @@ class DeterministicAgent(Agent):
 
     def __init__(self, cfg: Config, obs_dim: int, act_dim: int, critic: nn.Module):
         super().__init__(cfg, obs_dim, act_dim)
-        self.actor = DeterministicActor(obs_dim, act_dim, cfg.hidden)
+        self.actor = DeterministicActor(obs_dim, act_dim, cfg.hidden, cfg.layer_norm)
         self.critic = critic
         self.actor_target = frozen_copy(self.actor)
         self.critic_target = frozen_copy(self.critic)
@@ -55,6 +55,15 @@ class DeterministicAgent(Agent):
 
     def reset_noise(self) -> None:
         self.ou_state.zero_()
+
+    @torch.no_grad()
+    def set_support(self, v_min: float, v_max: float) -> None:
+        if not hasattr(self.critic, "set_support"):
+            return super().set_support(v_min, v_max)
+        self.critic.set_support(v_min, v_max)
+        if self.cfg.critic_init == "neutral":  # re-centre the (still untrained) output on the new atoms
+            self.critic.init_neutral(self.cfg.critic_init_value, shrink=False)
+        self.critic_target.load_state_dict(self.critic.state_dict())
 
     @torch.no_grad()
     def explore(self, obs: Tensor) -> Tensor:
@@ -78,9 +87,9 @@ class DeterministicAgent(Agent):
         next_act = self.actor_target(batch.next_obs)
         if cfg.target_noise > 0:
             next_act = (next_act + (noise * cfg.target_noise).clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(-1.0, 1.0)
-        return self.critic_target.target(
-            batch.next_obs, next_act, batch.reward, batch.terminated, cfg.gamma, lower_bound_tensor(cfg, batch)
-        )
+        atoms = getattr(self.critic_target, "atoms", None)
+        bound = lower_bound_tensor(cfg, batch, None if atoms is None else atoms[0])
+        return self.critic_target.target(batch.next_obs, next_act, batch.reward, batch.terminated, cfg.gamma, bound)
 
     def critic_loss(self, batch: Batch, noise: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         with torch.no_grad():

@@ -23,7 +23,7 @@ from qbins.functional.polyak import polyak_update
 class SACAgent(Agent):
     def __init__(self, cfg: Config, obs_dim: int, act_dim: int, critic: nn.Module):
         super().__init__(cfg, obs_dim, act_dim)
-        self.actor = SquashedGaussianActor(obs_dim, act_dim, cfg.hidden)
+        self.actor = SquashedGaussianActor(obs_dim, act_dim, cfg.hidden, cfg.layer_norm)
         self.critic = critic
         self.critic_target = frozen_copy(critic)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))

@@ -96,16 +96,19 @@ def task_figures(
     fig.suptitle(env)
     figs["losses"] = _save(fig, out, f"{slug}_losses")
 
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    for lab in labels:
-        d = m[(m.split == "eval") & (m.metric == "return_mean") & (m.label == lab)]
-        if d.empty:
-            continue
-        c = _mean_ci(d, "step")
-        ax.plot(c.index, c["mean"], color=palette[lab], label=lab, ls="--" if lab in DASHED else "-")
-        ax.fill_between(c.index, c["lo"], c["hi"], color=palette[lab], alpha=0.2)
-    ax.set(xlabel="environment steps", ylabel="evaluation return", title=f"{env}: learning curves (mean, 95% CI)")
-    _legend(ax)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    for ax, (split, metric, x) in zip(axes, [("train", "return", "episode"), ("eval", "return_mean", "step")]):
+        for lab in labels:
+            d = m[(m.split == split) & (m.metric == metric) & (m.label == lab)]
+            if d.empty:
+                continue
+            c = _mean_ci(d, x)
+            ax.plot(c.index, c["mean"], color=palette[lab], label=lab, ls="--" if lab in DASHED else "-")
+            ax.fill_between(c.index, c["lo"], c["hi"], color=palette[lab], alpha=0.2)
+    axes[0].set(xlabel="training episode", ylabel="training-episode return", title="return vs episodes")
+    axes[1].set(xlabel="environment steps", ylabel="evaluation return (deterministic)", title="return vs env steps")
+    fig.suptitle(f"{env}: learning curves (mean, 95% CI over seeds)")
+    _legend(axes[0])
     figs["learning_curve"] = _save(fig, out, f"{slug}_learning_curve")
 
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
@@ -138,10 +141,12 @@ def task_figures(
         ("q_mae", "Q-value MAE"),
         ("q_bias", "Q-value bias"),
         ("q_err_var", "variance of Q error"),
-        ("critic_loss_volatility", "critic-loss volatility"),
+        ("q_volatility", "mean-Q volatility (value units)"),
+        ("critic_loss_volatility", "critic-loss volatility (own units)"),
         ("actor_loss_volatility", "actor-loss volatility"),
+        ("s_per_step", "seconds per training step"),
     ]
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+    fig, axes = plt.subplots(2, 4, figsize=(15, 6))
     for ax, (col, title) in zip(axes.flat, panels):
         g = r.groupby("label")[col] if col in r else None
         means = [g.mean().get(lab, np.nan) if g is not None else np.nan for lab in labels]

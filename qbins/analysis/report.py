@@ -20,12 +20,14 @@ import numpy as np
 import pandas as pd
 
 from qbins import io
+from qbins.analysis import claims as claims_mod
 from qbins.analysis import stats
 from qbins.analysis.figures import colours, task_figures
 from qbins.analysis.load import Study, load_study
+from qbins.evaluation import volatility
 
-CLASSIFIERS = ("ce", "kl")
-BASELINES = ("sac", "ctd4", "td3")
+CLASSIFIERS = ("ce", "kl", "ce_plus", "hlgauss")
+BASELINES = ("sac", "td3", "ctd4")
 HYPER = [
     "actor_lr",
     "critic_lr",
@@ -124,6 +126,57 @@ def to_html(blocks: list[Block], title: str) -> str:
 
 
 # --- tables -----------------------------------------------------------------------------------
+def add_derived(study: Study) -> Study:
+    """Per-run measures the report judges claims on: seconds per training step (after the warm-up,
+    evaluation and compilation excluded) and the volatility of the per-episode mean Q estimate."""
+    r = study.runs.copy()
+    if "learn_steps_per_s" in r:
+        r["s_per_step"] = 1.0 / r["learn_steps_per_s"]
+    q = study.metrics[(study.metrics.split == "train") & (study.metrics.metric == "q_mean")]
+    vol = q.groupby(["env", "label", "seed"]).value.apply(volatility).rename("q_volatility")
+    r = r.drop(columns=[c for c in ("q_volatility",) if c in r]).merge(
+        vol.reset_index(), on=["env", "label", "seed"], how="left"
+    )
+    study.runs = r
+    return study
+
+
+def claims(study: Study) -> pd.DataFrame:
+    """Every quantitative claim of the paper (``qbins.analysis.claims.CLAIMS``) with our verdict."""
+    return claims_mod.evaluate(add_derived(study), scale=_scale)
+
+
+def time_per_step(study: Study) -> pd.DataFrame:
+    """Milliseconds per training step and per learning episode, with each agent's ratio to SAC."""
+    r = study.runs
+    t = r.groupby(["env", "label"], sort=False)[["s_per_step", "train_time_per_episode_s"]].mean().reset_index()
+    t["ms_per_step"] = 1000 * t.pop("s_per_step")
+    sac = t[t.label == "sac"].set_index("env").ms_per_step
+    t["step_time_vs_sac"] = t.ms_per_step / t.env.map(sac)
+    return t.rename(columns={"train_time_per_episode_s": "s_per_episode"})
+
+
+def solved_table(study: Study) -> pd.DataFrame:
+    """Per task with a 'solved' threshold: seeds that reach it per agent, and the mean return."""
+    rows = []
+    for (env, label), g in study.runs.groupby(["env", "label"], sort=False):
+        if env in claims_mod.SOLVED:
+            thr = claims_mod.SOLVED[env]
+            x = g.eval_return_mean.dropna()
+            rows.append(
+                {
+                    "env": env,
+                    "agent": label,
+                    "threshold": thr,
+                    "seeds solved": f"{int((x >= thr).sum())}/{len(x)}",
+                    "mean return": float(x.mean()),
+                    "min": float(x.min()),
+                    "max": float(x.max()),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
 def table2(study: Study) -> pd.DataFrame:
     c = study.configs.copy()
     c["hidden"] = c["hidden"].map(lambda h: "x".join(map(str, h)))
@@ -211,196 +264,6 @@ def _scale(study: Study, envs=None) -> str:
     return f"{r.env.nunique()} task(s), {seeds} seeds, {'/'.join(f'{s:,}' for s in steps)} steps"
 
 
-def _mean(study: Study, col: str, label: str, env: str | None = None) -> float:
-    r = study.runs[study.runs.label == label]
-    if env is not None:
-        r = r[r.env == env]
-    return float(r[col].mean()) if len(r) and col in r else float("nan")
-
-
-def _reduction(study, col, a, b, env=None) -> float:
-    """100 (1 - mean_a / mean_b), averaged over tasks where both ran."""
-    envs = [env] if env else list(dict.fromkeys(study.runs.env))
-    vals = [100 * (1 - _mean(study, col, a, e) / _mean(study, col, b, e)) for e in envs]
-    vals = [v for v in vals if np.isfinite(v)]
-    return float(np.mean(vals)) if vals else float("nan")
-
-
-def claims(study: Study) -> pd.DataFrame:
-    """Every quantitative claim of the paper, our value, its scale, and a verdict."""
-    rows = []
-    nm = "not measurable at this scale"
-
-    def add(claim, source, value, verdict, envs=None, note=""):
-        rows.append(
-            {
-                "claim": claim,
-                "source": source,
-                "measured": value,
-                "scale": _scale(study, envs),
-                "verdict": verdict,
-                "note": note,
-            }
-        )
-
-    def have(*labels, env=None):
-        r = study.runs if env is None else study.runs[study.runs.env == env]
-        return all((r.label == lab).any() for lab in labels)
-
-    for a in CLASSIFIERS:
-        for b in ("sac", "ctd4"):
-            if have(a, b):
-                red = _reduction(study, "train_time_per_episode_s", a, b)
-                add(
-                    f"{a.upper()} needs 40-60% less training time per episode than {b.upper()}",
-                    "abstract, Table 3",
-                    f"{red:.1f}% less",
-                    "reproduced" if red >= 40 else "not reproduced",
-                    note="wall time per learning episode, evaluation excluded, same machine and loop; "
-                    "reproduced when >= 40% less",
-                )
-            else:
-                add(f"{a.upper()} needs 40-60% less training time than {b.upper()}", "abstract, Table 3", "-", nm)
-        if have(a, "ctd4"):
-            red = _reduction(study, "params_total", a, "ctd4")
-            redc = _reduction(study, "params_critic", a, "ctd4")
-            add(
-                f"{a.upper()} has 75-77% fewer parameters than CTD4",
-                "abstract, 4.5.3",
-                f"{red:.1f}% fewer (critics alone: {redc:.1f}%)",
-                "reproduced" if 75 <= red <= 77 else "not reproduced",
-                note="2x256 MLPs; the paper's absolute counts (~12k vs ~51-60k) do not fit 2x256 networks",
-            )
-        if have(a, "sac"):
-            red = _reduction(study, "critic_loss_volatility", a, "sac")
-            need = 95 if a == "ce" else 98
-            add(
-                f"{a.upper()} has >{need}% lower loss volatility than SAC",
-                "Table 3, 4.5.5",
-                f"{red:.1f}% lower",
-                "reproduced" if red > need else "not reproduced",
-                note="critic loss: cross-entropy vs MSE are on different scales, so this ratio mixes units",
-            )
-    # absolute numbers of Table 3: (label, metric, low, high, claim, note)
-    absolute = [
-        (
-            lab,
-            "train_time_per_episode_s",
-            lo,
-            hi,
-            f"{lab.upper()} takes {lo}-{hi} s per training episode",
-            "absolute times depend on the machine and the episode length; compare ratios",
-        )
-        for lab, (lo, hi) in {"sac": (0.8, 1.2), "ctd4": (0.8, 1.2), "ce": (0.33, 0.7), "kl": (0.31, 0.7)}.items()
-    ]
-    absolute += [
-        (
-            lab,
-            "params_total",
-            lo,
-            hi,
-            f"{lab.upper()} has about {lo:,}-{hi:,} parameters",
-            "online actor and critics as built with the paper's 2x256 MLPs",
-        )
-        for lab, (lo, hi) in {
-            "ce": (11_000, 13_000),
-            "kl": (11_000, 13_000),
-            "sac": (12_000, 14_000),
-            "ctd4": (51_000, 60_000),
-        }.items()
-    ]
-    for lab, col, lo, hi, claim, note in absolute:
-        if have(lab):
-            v = _mean(study, col, lab)
-            add(
-                claim,
-                "Table 3",
-                f"{v:,.2f}" if v < 100 else f"{v:,.0f}",
-                "reproduced" if lo <= v <= hi else "not reproduced",
-                note=note,
-            )
-
-    pend = "Pendulum-v1"
-    if have("kl", "sac", "ctd4", env=pend):
-        best = min(_mean(study, "q_mae", "sac", pend), _mean(study, "q_mae", "ctd4", pend))
-        kl_mae = _mean(study, "q_mae", "kl", pend)
-        red = 100 * (1 - kl_mae / best)
-        text = f"{red:.1f}% lower" if red >= 0 else f"{-red:.0f}% higher"
-        add(
-            "KL has ~10% lower Q-value MAE on Pendulum than the best baseline",
-            "Table 3, 4.5.4",
-            f"{text} (KL {kl_mae:.1f} vs {best:.1f})",
-            "reproduced" if red >= 5 else "not reproduced",
-            envs=[pend],
-            note="the categorical critic starts near the middle of [V_min, V_max] (-500 on Pendulum) and its mean "
-            "error decays only like TD's (gamma per effective target update); scalar critics start near 0",
-        )
-    else:
-        add("KL has ~10% lower Q-value MAE on Pendulum", "Table 3, 4.5.4", "-", nm)
-    best_claims = [
-        (
-            "LunarLanderContinuous-v3",
-            CLASSIFIERS,
-            "KL (the proposed method) has the highest final return on LunarLander",
-            "Table 3, 4.5.1",
-        ),
-        ("BipedalWalker-v3", ("ctd4",), "CTD4 is best on BipedalWalker", "Table 3"),
-    ]
-    for env, winners, claim, source in best_claims:
-        if (study.runs.env == env).any():
-            r = study.runs[study.runs.env == env].groupby("label").eval_return_mean.mean()
-            add(
-                claim,
-                source,
-                f"best: {r.idxmax()} ({r.max():.1f})",
-                "reproduced" if r.idxmax() in winners else "not reproduced",
-                envs=[env],
-            )
-        else:
-            add(claim, source, "-", nm)
-    if have("ce", "kl"):
-        ce = study.runs[study.runs.label == "ce"].set_index(["env", "seed"]).eval_return_mean
-        kl = study.runs[study.runs.label == "kl"].set_index(["env", "seed"]).eval_return_mean
-        common = ce.index.intersection(kl.index)
-        diff = float((ce.loc[common] - kl.loc[common]).abs().max())
-        add(
-            "CE and KL behave differently (reported as two methods with different results)",
-            "Table 3, 4.5",
-            f"max |return(CE) - return(KL)| over paired seeds: {diff:.3g}",
-            "not reproduced" if diff < 1.0 else "reproduced",
-            note="their gradients are identical (tested); same seed gives the same training up to float noise",
-        )
-    for b in ("sac", "ctd4"):
-        if have(b):
-            mx = _mean(study, "critic_loss_max_abs", b)
-            claim = {"sac": "SAC loss spikes up to ~7,000", "ctd4": "CTD4 loss spikes up to ~10,000"}[b]
-            add(
-                claim,
-                "Table 3",
-                f"mean over runs of max |per-episode critic loss|: {mx:.3g}",
-                "reproduced" if mx >= 0.5 * (7000 if b == "sac" else 10000) else "not reproduced",
-            )
-    tt = tests_table(study)
-    for a in CLASSIFIERS:
-        for b in ("sac", "ctd4"):
-            t = tt[(tt.A == a) & (tt.B == b) & (tt.test == "paired t")] if len(tt) else tt
-            if t.empty:
-                continue
-            calls = t["significant (p<0.05)"]
-            better = (t.t > 0).all()
-            if calls.str.startswith("not called").any():
-                verdict = nm
-            else:
-                verdict = "reproduced" if (calls == "yes").all() and better else "not reproduced"
-            add(
-                f"{a.upper()} final return significantly above {b.upper()} (paired t-test)",
-                "4.5.1, 5",
-                "; ".join(f"{r.env}: t={r.t:.2f}, p={r.p:.3g}, n={r.seeds}" for r in t.itertuples()),
-                verdict,
-            )
-    return pd.DataFrame(rows)
-
-
 # --- the report -------------------------------------------------------------------------------
 def _versions() -> str:
     import gymnasium
@@ -414,13 +277,28 @@ def _versions() -> str:
     )
 
 
+def _budget_text(study: Study) -> str:
+    """How long the runs trained: the paper's N-episode reading or RL Zoo's step budgets."""
+    c = study.configs
+    eps = sorted(set(c.get("episodes", pd.Series([0])).fillna(0).astype(int)))
+    base = (
+        "Budget. Algorithm 1 of the paper loops over N training episodes and its figures run 0-100 on the "
+        "x-axis: qbins reads N = 100 training episodes per task (the `paper` preset), with RL Zoo's step budgets "
+        "(20k / 50k / 500k / 500k steps) as the other reading (the `zoo` preset). "
+    )
+    if eps and eps != [0]:
+        steps = r"/".join(f"{int(x):,}" for x in sorted(set(study.runs.total_steps)))
+        return base + f"These runs: {', '.join(map(str, eps))} training episodes each (env steps taken: {steps})."
+    return base + f"These runs: step budgets of {'/'.join(f'{int(x):,}' for x in sorted(set(c.steps)))} steps."
+
+
 def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Path | None = None) -> Path:
     """Write the report of ``study_dir`` to ``out``; returns the path of report.md.
 
     ``markdown_copy``: also write the Markdown there, with figure links relative to it
     (how ``docs/reproduction.md`` is made).
     """
-    study = load_study(study_dir)
+    study = add_derived(load_study(study_dir))
     out = Path(out)
     figdir, tabdir = out / "figures", out / "tables"
     tabdir.mkdir(parents=True, exist_ok=True)
@@ -432,6 +310,8 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
         "statistical_tests": tests_table(study),
         "claims": claims(study),
         "seed_accounting": seed_accounting(study),
+        "time_per_step": time_per_step(study),
+        "solved": solved_table(study),
     }
     for name, df in tables.items():
         io.write_csv(tabdir / f"{name}.csv", df)
@@ -456,6 +336,14 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
     blocks += [
         Block("h2", "Final return per task (deterministic policy, test episodes)"),
         Block("table", tables["final_return"], "mean, sd, IQM and 95% percentile-bootstrap CI over seeds"),
+        Block("h2", "Training time per step and per episode"),
+        Block(
+            "table",
+            tables["time_per_step"],
+            "ms per training step after the warm-up (evaluation and compilation excluded) and s per learning "
+            "episode, means over seeds; claims about training time are judged per step, since episode length "
+            "depends on the policy on every task but Pendulum",
+        ),
         Block("h2", "Table 3: comparison"),
         Block("table", tables["table3_comparison"], "means over seeds"),
         Block("h2", "Statistical tests of final return"),
@@ -474,6 +362,16 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
         Block("h2", "Table 2: hyperparameters used (read from the runs' configs)"),
         Block("table", tables["table2_hyperparameters"]),
     ]
+    if len(tables["solved"]):
+        blocks += [
+            Block("h2", "Which agents solve the tasks"),
+            Block(
+                "table",
+                tables["solved"],
+                "Gymnasium's thresholds (MountainCarContinuous 90, LunarLander 200, BipedalWalker 300); on "
+                "MountainCar a return near 0 means the car never reached the flag (it learned to save action cost)",
+            ),
+        ]
     blocks += [
         Block("h2", "Seeds per task and agent: finished, failed, diverged"),
         Block(
@@ -493,6 +391,18 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
             "p",
             f"Versions: {_versions()}. Machine: {platform.platform()}, {platform.processor() or 'cpu'}, "
             f"{os.cpu_count()} cores. Report command: {cmd} --out {out}.",
+        ),
+        Block("p", _budget_text(study)),
+        Block(
+            "p",
+            "CPUs the runs trained on (from their summaries): "
+            + (", ".join(sorted(set(study.runs.cpu.dropna().astype(str)))) if "cpu" in study.runs else "")
+            + (
+                f"; {int(study.runs.cpu.isna().sum())} runs predate the record"
+                if "cpu" in study.runs
+                else "not recorded"
+            )
+            + ". Times are compared only between runs of one study on one machine type.",
         ),
         Block("p", "Study runs: see study.json in the study directory (one entry per run, with overrides)."),
     ]

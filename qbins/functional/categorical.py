@@ -20,8 +20,10 @@ def support(v_min: float, v_max: float, num_atoms: int, *, dtype=torch.float32, 
 
 
 def expectation(logits: Tensor, atoms: Tensor) -> Tensor:
-    """Q(s, a) = sum_i softmax(logits)_i z_i, over the last dim: (..., K) -> (...)."""
-    return torch.softmax(logits, dim=-1) @ atoms
+    """Q(s, a) = sum_i softmax(logits)_i z_i, over the last dim: (..., K) -> (...).
+
+    An element-wise product and sum, not a matmul, so bf16 autocast never lowers its precision."""
+    return (torch.softmax(logits.float(), dim=-1) * atoms).sum(-1)
 
 
 def project(
@@ -84,3 +86,85 @@ def kl_divergence(logits: Tensor, target_probs: Tensor) -> Tensor:
     """Per-sample KL(P || softmax(logits)) = sum_i P_i (log P_i - log q_i), with 0 log 0 = 0."""
     log_q = torch.log_softmax(logits, dim=-1)
     return (torch.xlogy(target_probs, target_probs) - target_probs * log_q).sum(-1)
+
+
+def _clamp_to(values: Tensor, support: Tensor) -> Tensor:
+    return values.clamp(support[0], support[-1])
+
+
+def two_hot(values: Tensor, support: Tensor) -> Tensor:
+    """Two-hot encoding of scalar targets ("Stop Regressing", Farebrother et al. 2024, sec. 3):
+    y (B,) clamped to [z_0, z_{K-1}]; with b = (y - z_0) / dz, mass 1 - frac(b) on atom floor(b)
+    and frac(b) on floor(b) + 1; all of it on one atom when y lands on it. (B,) -> (B, K).
+    Its mean is y exactly for y inside the support."""
+    k = support.shape[0]
+    dz = (support[-1] - support[0]) / (k - 1)
+    b = (_clamp_to(values, support) - support[0]) / dz  # (B,)
+    snap = 8 * torch.finfo(b.dtype).eps * (k - 1)
+    rounded = b.round()
+    b = torch.where((b - rounded).abs() <= snap, rounded, b)
+    lower = b.floor().clamp(0, k - 1)
+    frac = (b - lower).unsqueeze(-1)  # (B, 1)
+    lower_idx = lower.long().unsqueeze(-1)  # (B, 1)
+    upper_idx = (lower_idx + 1).clamp(max=k - 1)
+    out = torch.zeros(*values.shape, k, dtype=values.dtype, device=values.device)  # (B, K)
+    out.scatter_add_(-1, lower_idx, 1.0 - frac)
+    out.scatter_add_(-1, upper_idx, frac)
+    return out
+
+
+def hl_gauss(values: Tensor, support: Tensor, sigma: float | Tensor) -> Tensor:
+    """HL-Gauss target ("Stop Regressing", Farebrother et al. 2024, eq. 3; Imani & White 2018):
+    the normal N(y, sigma^2) integrated over each atom's bin, renormalised to sum to 1.
+
+    Bins are centred on the atoms, with edges halfway between neighbours and the outer edges
+    dz/2 beyond the end atoms: e_0 = z_0 - dz/2, e_i = z_{i-1} + dz/2, e_K = z_{K-1} + dz/2;
+    p_i = Phi((e_{i+1} - y) / sigma) - Phi((e_i - y) / sigma), y clamped to [z_0, z_{K-1}] first.
+    ``sigma`` is in value units ("Stop Regressing" uses 0.75 dz). (B,) -> (B, K)."""
+    k = support.shape[0]
+    dz = (support[-1] - support[0]) / (k - 1)
+    edges = torch.cat([support[:1] - dz / 2, support + dz / 2])  # (K + 1,)
+    y = _clamp_to(values, support).unsqueeze(-1)  # (B, 1)
+    cdf = torch.special.ndtr((edges - y) / sigma)  # (B, K + 1)
+    p = cdf[..., 1:] - cdf[..., :-1]  # (B, K)
+    return p / p.sum(-1, keepdim=True)
+
+
+def hellinger(logits: Tensor, target_probs: Tensor) -> Tensor:
+    """Per-sample squared Hellinger distance H^2(P, Q) = 1 - sum_i sqrt(p_i q_i), Q = softmax(logits).
+
+    Written as sum_i sqrt(p_i) exp(log q_i / 2), so its gradient is finite where p_i = 0.
+    (B, K) -> (B,)."""
+    sqrt_q = torch.exp(0.5 * torch.log_softmax(logits, dim=-1))
+    return 1.0 - (target_probs.clamp_min(0).sqrt() * sqrt_q).sum(-1)
+
+
+def wasserstein(logits: Tensor, target_probs: Tensor, support: Tensor) -> Tensor:
+    """Per-sample 1-Wasserstein distance between P and Q = softmax(logits) on one evenly spaced
+    support, in value units: W1 = dz * sum_{i < K-1} |CDF_P(i) - CDF_Q(i)| (the 1-D closed form:
+    O(K), no optimal-transport solve). (B, K) -> (B,)."""
+    dz = (support[-1] - support[0]) / (support.shape[0] - 1)
+    diff = torch.cumsum(torch.softmax(logits, dim=-1) - target_probs, dim=-1)[..., :-1]  # (B, K - 1)
+    return dz * diff.abs().sum(-1)
+
+
+def auto_support(rewards, episode_ends, gamma: float) -> tuple[float, float]:
+    """The automatic support (qbins' rule; the paper leaves adaptive binning to future work).
+
+    From the warm-up's transitions: G_t, the discounted return-to-go within each episode
+    (``episode_ends``: indices of the last transition of each finished episode; the last, unfinished
+    episode counts as it is); lo = min(min G, 0), hi = max(max G, 0), span = hi - lo; the support is
+    [lo - span, hi + span]: the returns of random play widened by their own range on each side
+    (room for a better policy's returns), always holding 0. Everything stays in the task's units.
+    """
+    import numpy as np
+    from scipy.signal import lfilter
+
+    r = np.asarray(rewards, dtype=np.float64)
+    if r.size == 0:
+        raise ValueError("the automatic support needs at least one warm-up transition")
+    bounds = sorted({int(e) + 1 for e in episode_ends if 0 <= int(e) < r.size - 1} | {0, r.size})
+    g = np.concatenate([lfilter([1.0], [1.0, -gamma], r[a:b][::-1])[::-1] for a, b in zip(bounds[:-1], bounds[1:])])
+    lo, hi = min(float(g.min()), 0.0), max(float(g.max()), 0.0)
+    span = max(hi - lo, 1e-3)
+    return lo - span, hi + span

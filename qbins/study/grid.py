@@ -43,11 +43,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _main(agents):
+def _main(agents, env):
     return [(a, a, {}) for a in agents]
 
 
-def _ablation(agents):
+def _ablation(agents, env):
     # classification alone / lower bound alone / both (spec: "Q-value lower bound")
     return [
         ("ce_lb-none", "ce", dict(lower_bound="none")),
@@ -56,11 +56,43 @@ def _ablation(agents):
     ]
 
 
-def _batch_size(agents):
+def _batch_size(agents, env):
     return [(f"{a}_bs{b}", a, dict(batch_size=b)) for a in agents for b in (64, 128, 256)]
 
 
-STUDIES = {"main": _main, "ablation": _ablation, "batch_size": _batch_size}
+# The critic ablation (beyond the paper): each option of the classification critic alone on top
+# of the paper's `ce`, the recommended combination (`ce_plus`), and sac / td3 for reference.
+CRITIC_OPTIONS: dict[str, dict[str, Any]] = {
+    "hl_gauss": dict(target="hl_gauss"),
+    "two_hot": dict(target="two_hot"),
+    "hellinger": dict(loss="hellinger"),
+    "wasserstein": dict(loss="wasserstein"),
+    "twin_min": dict(n_critics=2, twin_reduce="min"),
+    "twin_mean": dict(n_critics=2, twin_reduce="mean"),
+    "smoothing": dict(target_noise=0.2, noise_clip=0.5, policy_delay=2),
+    "neutral": dict(critic_init="neutral"),
+    "layer_norm": dict(layer_norm=True),
+    "auto_support": dict(support="auto"),
+}
+# The two single options that helped most on Pendulum (docs/critic-ablation.md) go on to LunarLander.
+CRITIC_LUNAR_OPTIONS = ("hl_gauss", "neutral")
+CRITIC_BUDGETS = {
+    "Pendulum-v1": dict(steps=10_000, eval_every=2_000, eval_episodes=5, test_episodes=20),
+    "LunarLanderContinuous-v3": dict(steps=50_000, eval_every=10_000, eval_episodes=5, test_episodes=20),
+}
+
+
+def _critic(agents, env):
+    budget = CRITIC_BUDGETS.get(env, {})
+    options = CRITIC_OPTIONS if env == "Pendulum-v1" else {k: CRITIC_OPTIONS[k] for k in CRITIC_LUNAR_OPTIONS}
+    variants = [("ce", "ce", {})] + [(f"ce_{k}", "ce", v) for k, v in options.items()]
+    variants += [("ce_plus", "ce_plus", {}), ("sac", "sac", {}), ("td3", "td3", {})]
+    return [(label, agent, {**budget, **extra}) for label, agent, extra in variants]
+
+
+# what a named study runs when no --preset is given
+STUDY_DEFAULTS = {"critic": dict(envs=tuple(CRITIC_BUDGETS), seeds=(1, 2, 3, 4, 5))}
+STUDIES = {"main": _main, "ablation": _ablation, "batch_size": _batch_size, "critic": _critic}
 
 
 @dataclass(frozen=True)
@@ -113,7 +145,7 @@ def expand(
         raise QbinsError(f"unknown study {study!r}: allowed {', '.join(STUDIES)}")
     if preset is not None and preset not in PRESETS:
         raise QbinsError(f"unknown preset {preset!r}: allowed {', '.join(PRESETS)}")
-    base = PRESETS.get(preset, {}) if preset else {}
+    base = PRESETS.get(preset, {}) if preset else STUDY_DEFAULTS.get(study, {})
     envs = tuple(envs) if envs else base.get("envs")
     if not envs:
         raise QbinsError("no tasks: give --preset (smoke, quick, paper) or --envs")
@@ -131,7 +163,7 @@ def expand(
     specs = []
     for env in dict.fromkeys(canonical_env_id(e) for e in envs):
         check_env_id(env)
-        for label, agent, extra in STUDIES[study](agents):
+        for label, agent, extra in STUDIES[study](agents, env):
             ov = tuple(sorted({**overrides, **extra}.items()))
             for seed in seeds:
                 specs.append(RunSpec(env, label, agent, seed, ov))

@@ -1,0 +1,383 @@
+"""The paper's claims as data: one record per claim (text, source, what it measures, its rule).
+
+A rule is a small function ``(study, **params) -> (measured text, verdict, tasks, note)``; a new
+claim, task or agent adds a record, not code. Verdicts: "reproduced", "not reproduced", "not
+comparable" (the measure mixes units) or "not measurable at this scale" (the study lacks the
+tasks, agents or seeds the claim needs). KL's claims are judged on ``ce``'s runs (the two have the
+same gradients, tested); the CE-vs-KL claim itself uses both.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from qbins.analysis import stats
+
+NM = "not measurable at this scale"
+SOLVED = {"MountainCarContinuous-v0": 90.0, "LunarLanderContinuous-v3": 200.0, "BipedalWalker-v3": 300.0}
+KL_NOTE = "judged on ce's runs: KL and CE have identical gradients (tested)"
+
+
+@dataclass(frozen=True)
+class Claim:
+    text: str
+    source: str
+    measures: str
+    rule: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+def _label(study, label: str) -> tuple[str, str]:
+    """KL is judged on ce's runs when the study has ce (kl runs only a few seeds to show the equality)."""
+    if label == "kl" and (study.runs.label == "ce").any():
+        return "ce", KL_NOTE
+    return label, ""
+
+
+def _runs(study, label: str, env: str | None = None) -> pd.DataFrame:
+    r = study.runs[study.runs.label == label]
+    return r[r.env == env] if env is not None else r
+
+
+def _mean(study, col: str, label: str, env: str | None = None) -> float:
+    r = _runs(study, label, env)
+    return float(r[col].mean()) if len(r) and col in r else float("nan")
+
+
+def _envs(study, *labels) -> list[str]:
+    return [e for e in dict.fromkeys(study.runs.env) if all(len(_runs(study, lab, e)) for lab in labels)]
+
+
+# --- rules ------------------------------------------------------------------------------------
+def reduction(study, metric: str, a: str, b: str, lo: float, hi: float | None = None, unit: str = "less"):
+    """100 (1 - mean_a / mean_b) per task where both ran; reproduced when every task's value is in [lo, hi]."""
+    (a, note), envs = _label(study, a), None
+    envs = _envs(study, a, b)
+    if not envs or metric not in study.runs:
+        return "-", NM, envs, note
+    vals = {e: 100 * (1 - _mean(study, metric, a, e) / _mean(study, metric, b, e)) for e in envs}
+    ok = all(np.isfinite(v) and v >= lo and (hi is None or v <= hi) for v in vals.values())
+    text = "; ".join(f"{e}: {v:.1f}% {unit}" for e, v in vals.items())
+    return text, "reproduced" if ok else "not reproduced", envs, note
+
+
+def increase(study, metric: str, a: str, b: str, claimed: float):
+    """100 (mean_a / mean_b - 1) per task; reproduced when within +-50% of the ``claimed`` increase."""
+    envs = _envs(study, a, b)
+    if not envs or metric not in study.runs:
+        return "-", NM, envs, f"needs runs labelled {a} and {b} (qbins study --study critic)"
+    vals = {e: 100 * (_mean(study, metric, a, e) / _mean(study, metric, b, e) - 1) for e in envs}
+    ok = all(0.5 * claimed <= v <= 1.5 * claimed for v in vals.values())
+    text = "; ".join(f"{e}: {v:+.1f}%" for e, v in vals.items())
+    return text, "reproduced" if ok else "not reproduced", envs, "reproduced when within +-50% of the claimed increase"
+
+
+def not_comparable(study, metric: str, a: str, b: str, why: str):
+    """The paper's measure mixes units: show the number, make no verdict on it."""
+    text, _, envs, note = reduction(study, metric, a, b, 0.0)
+    return text, ("not comparable" if text != "-" else NM), envs, "; ".join(x for x in (why, note) if x)
+
+
+def absolute(study, metric: str, a: str, lo: float, hi: float, note: str = ""):
+    a, knote = _label(study, a)
+    envs = _envs(study, a)
+    if not envs or metric not in study.runs:
+        return "-", NM, envs, note
+    vals = {e: _mean(study, metric, a, e) for e in envs}
+    ok = all(lo <= v <= hi for v in vals.values())
+    text = "; ".join(f"{e}: {v:,.0f}" if abs(v) >= 100 else f"{e}: {v:.3g}" for e, v in vals.items())
+    return text, "reproduced" if ok else "not reproduced", envs, "; ".join(x for x in (note, knote) if x)
+
+
+def best(study, env: str, winners: tuple[str, ...], min_seeds: int = stats.MIN_SEEDS_FOR_SIGNIFICANCE):
+    r = study.runs[study.runs.env == env]
+    if r.empty or r.groupby("label").seed.nunique().min() < min_seeds:
+        return "-", NM, [env], f"needs {env} with >= {min_seeds} seeds per agent"
+    means = r.groupby("label").eval_return_mean.mean()
+    win = {w for w in winners} | ({"ce"} if "kl" in winners else set())
+    return (
+        f"best: {means.idxmax()} ({means.max():.1f}); " + ", ".join(f"{k} {v:.1f}" for k, v in means.items()),
+        "reproduced" if means.idxmax() in win else "not reproduced",
+        [env],
+        KL_NOTE if "kl" in winners else "",
+    )
+
+
+def significant(study, a: str, b: str, env: str | None = None, alpha: float = 0.05, better: bool = True):
+    """Paired t-test over seeds of final return, on ``env`` (or every task where both ran)."""
+    a, note = _label(study, a)
+    envs = [env] if env else _envs(study, a, b)
+    parts, calls = [], []
+    for e in envs:
+        ga, gb = _runs(study, a, e).set_index("seed"), _runs(study, b, e).set_index("seed")
+        common = ga.index.intersection(gb.index)
+        if not len(common):
+            continue
+        t = stats.paired_test(ga.loc[common].eval_return_mean, gb.loc[common].eval_return_mean)
+        call = stats.verdict_text(t, alpha)
+        calls.append((call, t))
+        parts.append(f"{e}: t={t['t']:.2f}, p={t['p']:.3g}, d_z={t['effect']:.2f}, n={t['n']}")
+    if not calls or any(c.startswith("not called") for c, _ in calls):
+        return "; ".join(parts) or "-", NM, envs, note
+    ok = all(c == "yes" and (t["t"] > 0) == better for c, t in calls)
+    return "; ".join(parts), "reproduced" if ok else "not reproduced", envs, note
+
+
+def q_mae_vs_best(study, a: str, env: str, baselines: tuple[str, ...], min_reduction: float):
+    a, note = _label(study, a)
+    have = [b for b in baselines if len(_runs(study, b, env))]
+    if not len(_runs(study, a, env)) or not have:
+        return "-", NM, [env], note
+    ref = min(_mean(study, "q_mae", b, env) for b in have)
+    mine = _mean(study, "q_mae", a, env)
+    red = 100 * (1 - mine / ref)
+    text = f"{red:.1f}% lower" if red >= 0 else f"{-red:.0f}% higher"
+    return (
+        f"{text} ({a} {mine:.1f} vs best baseline {ref:.1f})",
+        "reproduced" if red >= min_reduction else ("not reproduced"),
+        [env],
+        note,
+    )
+
+
+def equal(study, a: str, b: str, tol: float = 1.0):
+    """Do two agents give the same final return seed for seed?"""
+    ra, rb = (study.runs[study.runs.label == x].set_index(["env", "seed"]).eval_return_mean for x in (a, b))
+    common = ra.index.intersection(rb.index)
+    if not len(common):
+        return "-", NM, None, ""
+    diff = float((ra.loc[common] - rb.loc[common]).abs().max())
+    return (
+        f"max |return({a}) - return({b})| over {len(common)} paired runs: {diff:.3g}",
+        "reproduced" if diff >= tol else "not reproduced",
+        sorted({e for e, _ in common}),
+        "identical gradients (tested): the same seed trains the same up to float noise",
+    )
+
+
+def solves(study, env: str, threshold: float):
+    """Every agent solves ``env``: its final return reaches the task's threshold on every seed."""
+    r = study.runs[study.runs.env == env]
+    if r.empty:
+        return "-", NM, [env], ""
+    per = r.groupby("label").eval_return_mean
+    frac = per.apply(lambda x: int((x >= threshold).sum())).astype(int)
+    n = per.count()
+    text = "; ".join(
+        f"{lab}: {frac[lab]}/{n[lab]} seeds >= {threshold:g} (mean {per.mean()[lab]:.1f})" for lab in n.index
+    )
+    return text, "reproduced" if bool((frac == n).all()) else "not reproduced", [env], ""
+
+
+RULES: dict[str, Callable[..., tuple]] = {
+    "reduction": reduction,
+    "increase": increase,
+    "not_comparable": not_comparable,
+    "absolute": absolute,
+    "best": best,
+    "significant": significant,
+    "q_mae_vs_best": q_mae_vs_best,
+    "equal": equal,
+    "solves": solves,
+}
+
+_STEP = "wall time per training step after the warm-up (evaluation and compilation excluded), same machine and loop"
+_EPISODE = "wall time per learning episode; on every task but Pendulum episode length depends on the policy, so an "
+_EPISODE += "agent that crashes early looks faster: shown as the paper measures it, judged per step above"
+_LOSS = "cross-entropy (nats) vs MSE (squared return units): the ratio mixes units"
+_QVOL = "std of first differences of the per-episode mean Q estimate (task value units, every agent has it)"
+
+CLAIMS: list[Claim] = [
+    *(
+        Claim(
+            f"{a.upper()} needs 40-60% less training time than {b.upper()} (per step)",
+            "abstract, Table 3",
+            _STEP,
+            "reduction",
+            dict(metric="s_per_step", a=a, b=b, lo=40.0),
+        )
+        for a in ("ce", "kl")
+        for b in ("sac", "ctd4")
+    ),
+    *(
+        Claim(
+            f"{a.upper()} needs 40-60% less training time than {b.upper()} (per episode)",
+            "abstract, Table 3",
+            _EPISODE,
+            "reduction",
+            dict(metric="train_time_per_episode_s", a=a, b=b, lo=40.0),
+        )
+        for a in ("ce", "kl")
+        for b in ("sac", "ctd4")
+    ),
+    *(
+        Claim(
+            f"{a.upper()} has 75-77% fewer parameters than CTD4",
+            "abstract, 4.5.3",
+            "online actor + critics, 2x256 MLPs",
+            "reduction",
+            dict(metric="params_total", a=a, b="ctd4", lo=75.0, hi=77.0, unit="fewer"),
+        )
+        for a in ("ce", "kl")
+    ),
+    Claim(
+        "CE has >95% lower loss volatility than SAC (raw critic loss)",
+        "Table 3, 4.5.5",
+        _LOSS,
+        "not_comparable",
+        dict(metric="critic_loss_volatility", a="ce", b="sac", why=_LOSS),
+    ),
+    Claim(
+        "CE has >95% lower volatility than SAC (in value units)",
+        "Table 3, 4.5.5",
+        _QVOL,
+        "reduction",
+        dict(metric="q_volatility", a="ce", b="sac", lo=95.0, unit="lower"),
+    ),
+    Claim(
+        "KL has >98% lower volatility than SAC (in value units)",
+        "Table 3, 4.5.5",
+        _QVOL,
+        "reduction",
+        dict(metric="q_volatility", a="kl", b="sac", lo=98.0, unit="lower"),
+    ),
+    *(
+        Claim(
+            f"{a.upper()} takes {lo}-{hi} s per training episode",
+            "Table 3",
+            "mean wall time per learning episode",
+            "absolute",
+            dict(
+                metric="train_time_per_episode_s",
+                a=a,
+                lo=lo,
+                hi=hi,
+                note="absolute times depend on the machine and the episode length",
+            ),
+        )
+        for a, (lo, hi) in {"sac": (0.8, 1.2), "ctd4": (0.8, 1.2), "ce": (0.33, 0.7), "kl": (0.31, 0.7)}.items()
+    ),
+    *(
+        Claim(
+            f"{a.upper()} has about {lo:,}-{hi:,} parameters",
+            "Table 3",
+            "online actor + critics",
+            "absolute",
+            dict(metric="params_total", a=a, lo=lo, hi=hi, note="the paper's counts do not fit its own 2x256 networks"),
+        )
+        for a, (lo, hi) in {
+            "ce": (11_000, 13_000),
+            "kl": (11_000, 13_000),
+            "sac": (12_000, 14_000),
+            "ctd4": (51_000, 60_000),
+        }.items()
+    ),
+    Claim(
+        "KL has ~10% lower Q-value MAE on Pendulum than the best baseline",
+        "Table 3, 4.5.4",
+        "MAE of Q(s, pi(s)) vs the Monte-Carlo return",
+        "q_mae_vs_best",
+        dict(a="kl", env="Pendulum-v1", baselines=("sac", "td3", "ctd4"), min_reduction=5.0),
+    ),
+    Claim(
+        "KL (the proposed method) has the highest final return on LunarLander",
+        "Table 3, 4.5.1",
+        "mean final deterministic return over seeds",
+        "best",
+        dict(env="LunarLanderContinuous-v3", winners=("kl",)),
+    ),
+    Claim(
+        "KL's LunarLander return is significantly above SAC's (p < 0.01)",
+        "4.5.1",
+        "paired t-test over seeds",
+        "significant",
+        dict(a="kl", b="sac", env="LunarLanderContinuous-v3", alpha=0.01),
+    ),
+    Claim(
+        "KL's LunarLander return is significantly above CTD4's (p < 0.01)",
+        "4.5.1",
+        "paired t-test over seeds",
+        "significant",
+        dict(a="kl", b="ctd4", env="LunarLanderContinuous-v3", alpha=0.01),
+    ),
+    Claim(
+        "CTD4 is best on BipedalWalker",
+        "Table 3",
+        "mean final deterministic return over seeds",
+        "best",
+        dict(env="BipedalWalker-v3", winners=("ctd4",)),
+    ),
+    Claim(
+        "Every method solves MountainCarContinuous (return >= 90)",
+        "4.5.1",
+        "final return per seed vs 90",
+        "solves",
+        dict(env="MountainCarContinuous-v0", threshold=90.0),
+    ),
+    Claim(
+        "CE and KL behave differently (reported as two methods)",
+        "Table 3, 4.5",
+        "paired final returns",
+        "equal",
+        dict(a="ce", b="kl"),
+    ),
+    *(
+        Claim(
+            f"SAC/CTD4 loss spikes: {b.upper()} up to ~{v:,}",
+            "Table 3",
+            "max |per-episode critic loss|",
+            "absolute",
+            dict(metric="critic_loss_max_abs", a=b, lo=0.5 * v, hi=2.0 * v, note=_LOSS),
+        )
+        for b, v in (("sac", 7000), ("ctd4", 10000))
+    ),
+    Claim(
+        "Wasserstein adds ~37% training time over CE/KL",
+        "3.5.3",
+        _STEP,
+        "increase",
+        dict(metric="s_per_step", a="ce_wasserstein", b="ce", claimed=37.0),
+    ),
+    Claim(
+        "Hellinger adds ~20% training time over CE/KL",
+        "3.5.3",
+        _STEP,
+        "increase",
+        dict(metric="s_per_step", a="ce_hellinger", b="ce", claimed=20.0),
+    ),
+    *(
+        Claim(
+            f"{a.upper()} final return significantly above {b.upper()} (paired t-test, every task)",
+            "4.5.1, 5",
+            "paired t-test over seeds, p < 0.05",
+            "significant",
+            dict(a=a, b=b),
+        )
+        for a in ("ce", "kl")
+        for b in ("sac", "ctd4")
+    ),
+]
+
+
+def evaluate(study, claims: list[Claim] = CLAIMS, scale: Callable[[Any, list[str] | None], str] | None = None):
+    """The claims table: claim, source, what it measures, measured value, scale, verdict, note."""
+    rows = []
+    for c in claims:
+        measured, verdict, envs, note = RULES[c.rule](study, **c.params)
+        rows.append(
+            {
+                "claim": c.text,
+                "source": c.source,
+                "measures": c.measures,
+                "measured": measured,
+                "scale": scale(study, envs) if scale else "",
+                "verdict": verdict,
+                "note": note,
+            }
+        )
+    return pd.DataFrame(rows)

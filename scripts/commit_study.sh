@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Commit the finished runs of a study directory (config.json, summary.json, metrics.csv; failed runs'
+# error.json) and its index, never checkpoints or TensorBoard files. Usage: scripts/commit_study.sh DIR [MESSAGE]
+set -euo pipefail
+dir=${1:?study directory}
+msg=${2:-"Study $dir: finished runs"}
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
+files=()
+while IFS= read -r -d '' s; do
+  run=$(dirname "$s")
+  for f in config.json summary.json metrics.csv; do [[ -f "$run/$f" ]] && files+=("$run/$f"); done
+done < <(find "$dir" -name summary.json -print0)
+while IFS= read -r -d '' e; do files+=("$e" "$(dirname "$e")/config.json"); done < <(find "$dir" -name error.json -print0)
+for f in results.csv study.json; do [[ -f "$dir/$f" ]] && files+=("$dir/$f"); done
+git add -- "${files[@]}"
+git commit -q -m "$msg" -- "$dir" 2>/dev/null || git commit -q -m "$msg"
+echo "committed $(find "$dir" -name summary.json | wc -l) finished runs of $dir"
