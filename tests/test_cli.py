@@ -90,4 +90,8 @@ def test_no_eval_skips_evaluation(tmp_path):
 
 def test_console_script_no_traceback(tmp_path):
     p = subprocess.run([sys.executable, "-m", "qbins.cli", "train", "--agent", "nope"], capture_output=True, text=True)
-    assert p.returncode == 2 and "Traceback" not in p.stderr and "allowed ce, kl, sac, td3, ctd4" in p.stderr
+    assert (
+        p.returncode == 2
+        and "Traceback" not in p.stderr
+        and "allowed ce, kl, hlgauss, ce_plus, sac, td3, ctd4" in p.stderr
+    )

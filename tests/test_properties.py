@@ -1,7 +1,11 @@
-"""Property-based tests (Hypothesis) of the categorical maths and of config parsing."""
+"""Property-based tests (Hypothesis) of the categorical maths and of config parsing.
+
+Training (in the same test process) flushes denormals to zero, a process-wide CPU setting under
+which Hypothesis cannot draw floats; these tests switch it off while they run."""
 
 import dataclasses
 
+import pytest
 import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -10,6 +14,14 @@ from qbins.config import Config, parse_sets, parse_value
 from qbins.errors import QbinsError
 from qbins.functional import categorical as cat
 
+
+@pytest.fixture(autouse=True)
+def ieee_floats():
+    torch.set_flush_denormal(False)
+    yield
+    torch.set_flush_denormal(True)
+
+
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 DTYPES = st.sampled_from([torch.float32, torch.float64])
 
@@ -17,19 +29,24 @@ DTYPES = st.sampled_from([torch.float32, torch.float64])
 @st.composite
 def projection_case(draw, inside: bool):
     dtype = draw(DTYPES)
-    v_min = draw(st.floats(-1000, 100, allow_nan=False))
-    width = draw(st.floats(1e-2, 2000, allow_nan=False))
+    v_min = draw(st.floats(-1000, 100, allow_nan=False, allow_subnormal=False))
+    width = draw(st.floats(1e-2, 2000, allow_nan=False, allow_subnormal=False))
     v_max = v_min + width
     k = draw(st.integers(2, 101))
     b = draw(st.integers(1, 8))
-    gamma = draw(st.floats(0.0, 1.0, exclude_min=True))
+    gamma = draw(st.floats(0.0, 1.0, exclude_min=True, allow_subnormal=False))
     done = torch.tensor(draw(st.lists(st.booleans(), min_size=b, max_size=b)), dtype=dtype)
     if inside:  # every shifted atom r + gamma z_i (or r itself when done) lies in [v_min, v_max]
         lo, hi = v_min * (1 - gamma), v_max * (1 - gamma)
-        rewards = [draw(st.floats(v_min, v_max) if d else st.floats(lo, hi)) for d in done]
+        rewards = [
+            draw(st.floats(v_min, v_max, allow_subnormal=False) if d else st.floats(lo, hi, allow_subnormal=False))
+            for d in done
+        ]
     else:
-        rewards = draw(st.lists(st.floats(-1e4, 1e4, allow_nan=False), min_size=b, max_size=b))
-    logits = torch.tensor(draw(st.lists(st.floats(-20, 20), min_size=b * k, max_size=b * k)), dtype=dtype)
+        rewards = draw(st.lists(st.floats(-1e4, 1e4, allow_nan=False, allow_subnormal=False), min_size=b, max_size=b))
+    logits = torch.tensor(
+        draw(st.lists(st.floats(-20, 20, allow_subnormal=False), min_size=b * k, max_size=b * k)), dtype=dtype
+    )
     probs = torch.softmax(logits.reshape(b, k), -1)  # (B, K)
     atoms = cat.support(v_min, v_max, k, dtype=dtype)
     return probs, torch.tensor(rewards, dtype=dtype), done, gamma, atoms
@@ -62,8 +79,8 @@ def test_projection_keeps_the_mean_for_targets_inside_the_support(case):
 
 @SETTINGS
 @given(
-    v_min=st.floats(-1000, 0, allow_nan=False),
-    width=st.floats(1.0, 2000, allow_nan=False),
+    v_min=st.floats(-1000, 0, allow_nan=False, allow_subnormal=False),
+    width=st.floats(1.0, 2000, allow_nan=False, allow_subnormal=False),
     k=st.integers(2, 101),
     at_max=st.booleans(),
 )
@@ -101,7 +118,7 @@ def test_set_items_raise_only_qbins_errors(items):
 
 
 JSON = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=10),
+    st.none() | st.booleans() | st.integers() | st.floats(allow_subnormal=False) | st.text(max_size=10),
     lambda children: st.lists(children, max_size=3) | st.dictionaries(st.text(max_size=5), children, max_size=3),
     max_leaves=8,
 )

@@ -201,6 +201,10 @@ def table3(study: Study) -> pd.DataFrame:
         "train_steps_per_s": "steps/s",
         "params_total": "parameters",
         "q_mae": "Q MAE",
+        "q_bias": "Q bias",
+        "q_edge_mass": "edge-atom mass",
+        "q_volatility": "mean-Q volatility",
+        "s_per_step": "s per step",
         "eval_return_mean": "final return",
     }
     cols = {k: v for k, v in cols.items() if k in r}
