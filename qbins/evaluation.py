@@ -108,3 +108,20 @@ def cpu_model() -> str:
     import platform
 
     return platform.processor() or "unknown"
+
+
+def code_version() -> str:
+    """qbins' version, plus the git commit of its source tree when it runs from a checkout."""
+    import subprocess
+    from pathlib import Path
+
+    import qbins
+
+    here = Path(qbins.__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{qbins.__version__}+{commit}" if commit else qbins.__version__

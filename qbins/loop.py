@@ -29,7 +29,7 @@ from qbins.buffer import ReplayBuffer
 from qbins.config import Config, check_device_available
 from qbins.envs import dims, make_env
 from qbins.errors import QbinsError
-from qbins.evaluation import cpu_model, loss_stability, q_accuracy, run_episodes
+from qbins.evaluation import code_version, cpu_model, loss_stability, q_accuracy, run_episodes
 from qbins.functional.categorical import auto_support
 
 EVAL_SEED_OFFSET = 10_000
@@ -435,6 +435,7 @@ def summarise(cfg: Config, state: LoopState, clock: _Clock, agent, eval_env) -> 
         **quality,
         "torch_version": torch.__version__,
         "cpu": cpu_model(),
+        "qbins_version": code_version(),
         "torch_threads": torch.get_num_threads(),
     }
     if agent.n_updates == 0:

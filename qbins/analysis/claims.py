@@ -163,8 +163,9 @@ def equal(study, a: str, b: str, tol: float = 1.0):
 def solves(study, env: str, threshold: float):
     """Every agent solves ``env``: its final return reaches the task's threshold on every seed."""
     r = study.runs[study.runs.env == env]
-    if r.empty:
-        return "-", NM, [env], ""
+    missing = sorted(set(study.runs.label) - set(r.label))
+    if r.empty or missing:
+        return "-", NM, [env], f"no runs on {env} yet for {', '.join(missing)}" if missing else ""
     per = r.groupby("label").eval_return_mean
     frac = per.apply(lambda x: int((x >= threshold).sum())).astype(int)
     n = per.count()
