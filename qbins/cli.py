@@ -138,7 +138,8 @@ def _report(args: argparse.Namespace) -> int:
     if not Path(args.study_dir).is_dir():
         raise QbinsError(f"study directory {args.study_dir!r} does not exist")
     out = args.out or str(Path(args.study_dir) / "report")
-    md = make_report(args.study_dir, out, markdown_copy=getattr(args, "markdown", None))
+    kw = {"title": args.title} if getattr(args, "title", None) else {}
+    md = make_report(args.study_dir, out, markdown_copy=getattr(args, "markdown", None), **kw)
     print(f"report: {md} and {Path(out) / 'report.html'}")
     return 0
 
@@ -256,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("study_dir")
     rp.add_argument("--out", default=None, help="report directory (default STUDY_DIR/report)")
     rp.add_argument("--markdown", default=None, help="also write the Markdown here (e.g. docs/reproduction.md)")
+    rp.add_argument("--title", default=None, help="the report's title")
     rp.set_defaults(func=_report)
 
     rr = sub.add_parser("reproduce", help="run a study preset, then its report")

@@ -1,4 +1,6 @@
-"""Shared test settings."""
+"""Shared test settings and command lines."""
+
+import sys
 
 # overrides for very short study runs (seconds each)
 TINY_RUN = dict(
@@ -19,3 +21,24 @@ def cli_sets(overrides: dict) -> list[str]:
     for k, v in overrides.items():
         out += ["--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}"]
     return out
+
+
+def study_cmd(out, agents, seeds, workers, sets, env="Pendulum-v1"):
+    """The `qbins study` command line for a one-task grid."""
+    return [
+        sys.executable,
+        "-m",
+        "qbins.cli",
+        "study",
+        "--envs",
+        env,
+        "--agents",
+        *agents,
+        "--seeds",
+        seeds,
+        "--out",
+        str(out),
+        "--workers",
+        str(workers),
+        *cli_sets(sets),
+    ]

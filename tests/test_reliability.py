@@ -23,7 +23,7 @@ from qbins.errors import QbinsError
 from qbins.loop import DivergedError
 from qbins.study import expand, run_study
 from qbins.study.runner import run_one
-from tests.helpers import TINY_RUN, cli_sets
+from tests.helpers import TINY_RUN, cli_sets, study_cmd
 
 TINY = {**TINY_RUN, "steps": 300}
 QBINS = [sys.executable, "-m", "qbins.cli"]
@@ -154,26 +154,8 @@ def test_diverged_seed_is_failed_and_counted_in_report(tmp_path):
 
 
 # --- 4, 5, 13. workers that die, studies that die, locks ---------------------------------------------
-def _study_cmd(out, env, agents, seeds, sets, workers=2):
-    return [
-        *QBINS,
-        "study",
-        "--envs",
-        env,
-        "--agents",
-        *agents,
-        "--seeds",
-        seeds,
-        *cli_sets(sets),
-        "--out",
-        str(out),
-        "--workers",
-        str(workers),
-    ]
-
-
 def test_sigkilled_worker_is_a_failed_run_and_the_grid_goes_on(tmp_path):
-    cmd = _study_cmd(tmp_path, "tests.faulty_envs:KilledPendulum-v0", ["ce"], "1-3", TINY)
+    cmd = study_cmd(tmp_path, ["ce"], "1-3", 2, TINY, env="tests.faulty_envs:KilledPendulum-v0")
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert p.returncode == 1 and "KilledPendulum-v0/ce/seed_2" in p.stderr and "Traceback" not in p.stderr
     index = pd.read_csv(tmp_path / "results.csv").set_index("seed")
@@ -195,7 +177,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_sigkilled_study_takes_its_workers_and_resumes(tmp_path):
-    cmd = _study_cmd(tmp_path, "Pendulum-v1", ["ce", "sac"], "1-2", {**TINY, "steps": 800, "checkpoint_every": 200})
+    cmd = study_cmd(tmp_path, ["ce", "sac"], "1-2", 2, {**TINY, "steps": 800, "checkpoint_every": 200})
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and len(_children(p.pid) - {p.pid}) < 2:

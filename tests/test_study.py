@@ -4,7 +4,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import gymnasium as gym
@@ -16,7 +15,7 @@ import torch
 from qbins.errors import QbinsError
 from qbins.evaluation import loss_stability, q_accuracy, volatility
 from qbins.study import expand, is_done, parse_seeds, run_study
-from tests.helpers import TINY_RUN, cli_sets
+from tests.helpers import TINY_RUN, study_cmd
 
 TINY = TINY_RUN
 
@@ -130,30 +129,8 @@ def test_failing_run_is_recorded_and_others_finish(tmp_path):
     assert list(index.status) == ["ok", "ok", "failed"]
 
 
-def study_cmd(out, agents, seeds, workers, sets):
-    """The `qbins study` command line for a Pendulum grid."""
-    return [
-        sys.executable,
-        "-m",
-        "qbins.cli",
-        "study",
-        "--envs",
-        "Pendulum-v1",
-        "--agents",
-        *agents,
-        "--seeds",
-        seeds,
-        "--out",
-        str(out),
-        "--workers",
-        str(workers),
-        *cli_sets(sets),
-    ]
-
-
 def test_cli_failed_run_exit_code(tmp_path):
-    cmd = study_cmd(tmp_path, ["ce"], "1-2", 1, TINY)
-    cmd[cmd.index("Pendulum-v1")] = "tests.faulty_envs:CrashPendulum-v0"
+    cmd = study_cmd(tmp_path, ["ce"], "1-2", 1, TINY, env="tests.faulty_envs:CrashPendulum-v0")
     p = subprocess.run(cmd, capture_output=True, text=True)
     assert p.returncode == 1 and "CrashPendulum-v0/ce/seed_2" in p.stderr and "Traceback" not in p.stderr
     assert "seed_1" not in p.stderr.split("failed")[-1]

@@ -296,7 +296,12 @@ def _budget_text(study: Study) -> str:
     return base + f"These runs: step budgets of {'/'.join(f'{int(x):,}' for x in sorted(set(c.steps)))} steps."
 
 
-def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Path | None = None) -> Path:
+def make_report(
+    study_dir: str | Path,
+    out: str | Path,
+    markdown_copy: str | Path | None = None,
+    title: str = "qbins reproduction report: Kim 2025, classification critics",
+) -> Path:
     """Write the report of ``study_dir`` to ``out``; returns the path of report.md.
 
     ``markdown_copy``: also write the Markdown there, with figure links relative to it
@@ -321,7 +326,7 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
         io.write_csv(tabdir / f"{name}.csv", df)
 
     blocks = [
-        Block("h1", "qbins reproduction report: Kim 2025, classification critics"),
+        Block("h1", title),
         Block(
             "p",
             f"Study: {study.path}. {len(study.runs)} finished runs, {len(study.failed)} failed. "
@@ -418,5 +423,5 @@ def make_report(study_dir: str | Path, out: str | Path, markdown_copy: str | Pat
         copy.parent.mkdir(parents=True, exist_ok=True)
         rel = to_markdown(blocks, out).replace("](figures/", f"]({os.path.relpath(figdir, copy.parent)}/")
         copy.write_text(rel)
-    (out / "report.html").write_text(to_html(blocks, "qbins reproduction report"))
+    (out / "report.html").write_text(to_html(blocks, title))
     return out / "report.md"
