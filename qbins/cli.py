@@ -289,6 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import os
+
+    if os.getcwd() not in sys.path:  # `--env my_module:MyEnv-v0` finds my_module.py here, as `python -m` would
+        sys.path.append(os.getcwd())
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.simplefilter("default")
