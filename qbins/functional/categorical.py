@@ -26,6 +26,15 @@ def expectation(logits: Tensor, atoms: Tensor) -> Tensor:
     return (torch.softmax(logits.float(), dim=-1) * atoms).sum(-1)
 
 
+def snap_to_atoms(b: Tensor, k: int) -> Tensor:
+    """Fractional atom positions b in [0, K-1], with values within a few ulps of an integer made
+    that integer: a target on an atom can come out a few ulps off (float32 V_max: 94.99999 for 95),
+    and would leak a sliver of its mass to the neighbour below."""
+    snap = 8 * torch.finfo(b.dtype).eps * (k - 1)
+    rounded = b.round()
+    return torch.where((b - rounded).abs() <= snap, rounded, b)
+
+
 def project(
     next_probs: Tensor,
     rewards: Tensor,
@@ -61,12 +70,7 @@ def project(
     if lower_bound is not None:
         tz = torch.maximum(tz, lower_bound.to(tz.dtype).unsqueeze(-1))
     tz = tz.clamp(v_min, v_max)
-    b = (tz - v_min) / dz  # (B, K), in [0, K-1]
-    # A target on an atom can come out a few ulps off an integer (float32 V_max: 94.99999 for 95);
-    # snap it, or a sliver of its mass would leak to the neighbour below.
-    snap = 8 * torch.finfo(b.dtype).eps * (k - 1)
-    rounded = b.round()
-    b = torch.where((b - rounded).abs() <= snap, rounded, b)
+    b = snap_to_atoms((tz - v_min) / dz, k)  # (B, K), in [0, K-1]
     lower = b.floor().clamp(0, k - 1)
     frac = b - lower  # weight for the upper neighbour, in [0, 1)
     lower_idx = lower.long()
@@ -99,10 +103,7 @@ def two_hot(values: Tensor, support: Tensor) -> Tensor:
     Its mean is y exactly for y inside the support."""
     k = support.shape[0]
     dz = (support[-1] - support[0]) / (k - 1)
-    b = (_clamp_to(values, support) - support[0]) / dz  # (B,)
-    snap = 8 * torch.finfo(b.dtype).eps * (k - 1)
-    rounded = b.round()
-    b = torch.where((b - rounded).abs() <= snap, rounded, b)
+    b = snap_to_atoms((_clamp_to(values, support) - support[0]) / dz, k)  # (B,)
     lower = b.floor().clamp(0, k - 1)
     frac = (b - lower).unsqueeze(-1)  # (B, 1)
     lower_idx = lower.long().unsqueeze(-1)  # (B, 1)
