@@ -22,6 +22,7 @@ import torch
 
 from qbins import io
 from qbins.evaluation import cpu_model
+from qbins.fastpath import matmul_rates
 
 ENV = "Pendulum-v1"
 
@@ -51,6 +52,7 @@ def _filled_agent(agent_name: str, batch: int, **overrides):
 
 
 def update_rate(agent_name: str, updates: int, batch: int = 256, **overrides) -> float:
+    overrides.setdefault("compile", default_compile(agent_name, **overrides))
     agent, buf = _filled_agent(agent_name, batch, **overrides)
     g = torch.Generator().manual_seed(0)
     for _ in range(20):
@@ -82,7 +84,7 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
 
     agent, *flags = text.split("+")
     get_agent_spec(agent)
-    known = {"compile": ("compile", True), "bf16": ("precision", "bf16")}
+    known = {"compile": ("compile", True), "eager": ("compile", False), "bf16": ("precision", "bf16")}
     out = {}
     for f in flags:
         if "=" in f:
@@ -95,9 +97,20 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     return agent, out
 
 
+def default_compile(agent_name: str, **overrides) -> bool:
+    """What ``compile=auto`` chooses for a default-length run of this variant (the preset's steps):
+    the bench's short segments would otherwise always resolve to eager."""
+    import qbins
+    from qbins.fastpath import decide_compile
+
+    cfg = qbins.make_config(agent_name, ENV, **overrides)
+    return decide_compile(cfg.compile, cfg.device, cfg.steps - cfg.warmup_steps)[0]
+
+
 def qbins_env_rate(agent_name: str, warmup: int, steps: int, **overrides) -> float:
     import qbins
 
+    overrides.setdefault("compile", default_compile(agent_name, **overrides))
     run = qbins.train(
         agent_name,
         ENV,
@@ -157,7 +170,8 @@ def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
     return steps / (time.perf_counter() - t0)
 
 
-DEFAULT_VARIANTS = ("ce", "kl", "sac", "td3", "ctd4", "ce+compile", "sac+compile", "ce+compile+bf16")
+# bare names run as ``qbins train`` does by default (compile=auto: compiled for the preset's 20k steps)
+DEFAULT_VARIANTS = ("ce", "ce+eager", "kl", "sac", "sac+eager", "td3", "ctd4", "ce+bf16")
 
 
 def run_bench(
@@ -177,6 +191,10 @@ def run_bench(
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     peak = matmul_gflops()
+    rates = matmul_rates()
+    print(
+        f"machine: {cpu_model()}; matmul 256^3: fp32 {rates['fp32']:.1f} GFLOP/s, bf16 {rates['bf16']:.1f}", flush=True
+    )
     rows: list[dict[str, Any]] = []
     variants = [(v, *parse_variant(v)) for v in agents]
     contenders = [
@@ -219,6 +237,8 @@ def run_bench(
         table["x_sb3_sac"] = table.env_steps_per_s / ref.iloc[0]
     table.attrs = {
         "peak_gflops": peak,
+        "matmul256_fp32_gflops": rates["fp32"],
+        "matmul256_bf16_gflops": rates["bf16"],
         "machine": f"{cpu_model()}, {platform.platform()}, {torch.get_num_threads()} torch threads",
         "torch": torch.__version__,
         "steps": steps,
@@ -255,7 +275,10 @@ def to_markdown(table: pd.DataFrame, command: str) -> str:
         f"Command: `{command}`",
         "",
         f"Machine: {meta['machine']}; torch {meta['torch']}; measured fp32 matmul peak "
-        f"{meta['peak_gflops']:.0f} GFLOP/s. Pendulum-v1, 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
+        f"{meta['peak_gflops']:.0f} GFLOP/s (1024^3); at the networks' 256^3 shape fp32 "
+        f"{meta.get('matmul256_fp32_gflops', float('nan')):.1f} and bf16 "
+        f"{meta.get('matmul256_bf16_gflops', float('nan')):.1f} GFLOP/s. "
+        f"Pendulum-v1, 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
         f"then {meta['steps']} timed steps; median of {meta['repeats']} repetitions (min, max).",
         "",
         "| " + " | ".join(cols) + " |",

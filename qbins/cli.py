@@ -34,8 +34,8 @@ def _train(args: argparse.Namespace) -> int:
     for key in ("seed", "steps"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
-    if args.compile:
-        overrides["compile"] = True
+    if args.compile is not None:
+        overrides["compile"] = args.compile
     if args.device is not None:
         overrides["device"] = args.device
     if args.no_eval:
@@ -213,7 +213,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default=None, help="run directory to write")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
     t.add_argument("--no-eval", action="store_true", help="skip periodic and final evaluation (for timing)")
-    t.add_argument("--compile", action="store_true", help="compile the whole update (ce, kl, td3, ctd4)")
+    c = t.add_mutually_exclusive_group()
+    c.add_argument(
+        "--compile",
+        dest="compile",
+        action="store_const",
+        const=True,
+        default=None,
+        help="always compile the update (default: auto, compiled for runs of >= 10,000 updates)",
+    )
+    c.add_argument("--no-compile", dest="compile", action="store_const", const=False, help="never compile")
     t.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default cpu)")
     t.add_argument("--dry-run", action="store_true", help="print the networks and parameter counts, do not train")
     t.add_argument("--force", action="store_true", help="overwrite a run already in --out")

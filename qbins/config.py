@@ -26,6 +26,7 @@ Loss = Literal["ce", "kl", "hellinger", "wasserstein"]
 TwinReduce = Literal["min", "mean"]
 CriticInit = Literal["default", "neutral"]
 Support = Literal["fixed", "auto"]
+CompileMode = bool | Literal["auto"]
 
 
 def _f(default: Any, help: str) -> Any:
@@ -48,7 +49,11 @@ class Config:
     q_episodes: int = _f(10, "episodes whose first-half states measure Q-value accuracy at the end (0: skip)")
     device: str = _f("cpu", "torch device: cpu, cuda, cuda:0, ...")
     precision: Precision = _f("fp32", "matmul precision of the update: fp32, bf16 (autocast; experimental)")
-    compile: bool = _f(False, "run the whole update as one torch.compile'd pure function")
+    compile: CompileMode = _f(
+        "auto",
+        "run the whole update as one torch.compile'd pure function: true, false, or auto (compiled when a "
+        "compiler works here and the run makes >= 10,000 updates)",
+    )
     checkpoint_every: int = _f(
         10_000, "save everything needed to resume the run every N steps, at the next episode end (0: never)"
     )
@@ -171,6 +176,8 @@ def _type_name(t: Any) -> str:
         return "a list of integers"
     if t == (float | None):
         return "a number or null"
+    if t == CompileMode:
+        return "true, false or auto"
     return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(t, str(t))
 
 
@@ -180,7 +187,9 @@ def check_type(key: str, value: Any) -> Any:
     strings are never coerced: ``"compile": "false"`` is an error, not a truthy string."""
     t = _hints()[key]
     ok = None
-    if get_origin(t) is Literal or t is str:
+    if t == CompileMode:
+        ok = value if isinstance(value, bool) or value == "auto" else None
+    elif get_origin(t) is Literal or t is str:
         ok = value if isinstance(value, str) else None
     elif t is bool:
         ok = value if isinstance(value, bool) else None
@@ -244,7 +253,9 @@ def parse_value(key: str, text: str) -> Any:
     try:
         if get_origin(t) is Literal:
             return text
-        if t is bool:
+        if t == CompileMode and text.lower() == "auto":
+            return "auto"
+        if t is bool or t == CompileMode:
             if text.lower() in ("1", "true", "yes"):
                 return True
             if text.lower() in ("0", "false", "no"):

@@ -30,6 +30,7 @@ from qbins.config import Config, check_device_available
 from qbins.envs import dims, make_env
 from qbins.errors import QbinsError
 from qbins.evaluation import code_version, cpu_model, loss_stability, q_accuracy, run_episodes
+from qbins.fastpath import ThreadShare, decide_compile
 from qbins.functional.categorical import auto_support
 
 EVAL_SEED_OFFSET = 10_000
@@ -47,14 +48,6 @@ class DivergedError(QbinsError):
 def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
-
-
-def set_threads(threads: int) -> None:
-    """Limit torch's intra-op threads; also flush denormals to zero (Adam moments of dead ReLUs
-    decay into subnormal floats, which are many times slower on CPUs)."""
-    if threads > 0:
-        torch.set_num_threads(threads)
-    torch.set_flush_denormal(True)
 
 
 class _Progress:
@@ -241,6 +234,66 @@ def _check_finite_episode(step: int, episode: int, metrics: dict[str, float], ag
         raise DivergedError(f"non-finite parameters {names[:3]} at step {step} (episode {episode}): the run diverged")
 
 
+class Episode:
+    """The running sums of one training episode: return, length, loss sums (tensors, no sync)."""
+
+    def __init__(self, start_s: float):
+        self.start_s, self.ret, self.length = start_s, 0.0, 0
+        self.sums: dict[str, torch.Tensor] = {}
+        self.counts: dict[str, int] = defaultdict(int)
+
+    def add_step(self, reward: float) -> None:
+        self.ret += float(reward)
+        self.length += 1
+
+    def add_update(self, metrics: dict[str, torch.Tensor]) -> None:
+        for k, v in metrics.items():
+            self.sums[k] = self.sums[k] + v if k in self.sums else v
+            self.counts[k] += 1
+
+    def metrics(self, time_s: float, train_time_s: float) -> dict[str, float]:
+        """The episode's row of metrics: return, length, times, the mean of every update metric."""
+        out = {"return": self.ret, "length": self.length, "episode_time_s": time_s, "train_time_s": train_time_s}
+        out.update({k: (self.sums[k] / self.counts[k]).item() for k in self.sums})  # one sync per episode
+        return out
+
+
+def collect(cfg: Config, env, agent, buffer: ReplayBuffer, obs, step: int, episode: int):
+    """One env step: a uniform random action during the warm-up, the exploring policy after;
+    the transition goes into the buffer. Returns ``(next_obs, reward, terminated, truncated)``."""
+    action = env.action_space.sample() if step <= cfg.warmup_steps else agent.act(obs, deterministic=False)
+    next_obs, reward, terminated, truncated, _ = env.step(action)
+    _check_finite_step(step, episode, next_obs, reward)
+    buffer.add(obs, action, reward, next_obs, terminated)
+    return next_obs, reward, terminated, truncated
+
+
+def update(cfg: Config, agent, buffer: ReplayBuffer, sampler: torch.Generator, step: int) -> dict[str, torch.Tensor]:
+    """One gradient update once the warm-up is over and the buffer holds a batch (else nothing)."""
+    if step > cfg.warmup_steps and len(buffer) >= cfg.batch_size:
+        return agent.update(buffer.sample(cfg.batch_size, sampler))
+    return {}
+
+
+def evaluate(cfg: Config, agent, eval_env, step: int) -> dict[str, float]:
+    """Periodic evaluation on its own env, seeded from the step: it consumes no training RNG."""
+    r = run_episodes(agent, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET + step)
+    return {"return_mean": r.mean(), "return_std": r.std()}
+
+
+class _Recorder:
+    """Metric rows (for metrics.csv) and their TensorBoard mirror."""
+
+    def __init__(self, rows: list[dict[str, Any]], tb):
+        self.rows, self.tb = rows, tb
+
+    def __call__(self, split: str, step: int, episode: int, wall: float, metrics: dict[str, float]) -> None:
+        for k, v in metrics.items():
+            self.rows.append(dict(split=split, step=step, episode=episode, wall_time_s=wall, metric=k, value=float(v)))
+            if self.tb is not None:
+                self.tb.add_scalar(f"{split}/{k}", v, step)
+
+
 def train(
     cfg: Config,
     out: str | Path | None = None,
@@ -258,25 +311,29 @@ def train(
     """
     out = Path(out) if out is not None else None
     check_device_available(cfg.device)
-    saved = None
-    if resume:
-        if out is None or not (out / RESUME_FILE).is_file():
-            raise QbinsError(
-                f"cannot resume {str(out)!r}: it has no {RESUME_FILE} (checkpoint_every=0, or killed early)"
-            )
-        saved = load_torch(out / RESUME_FILE)
-        if Config.from_dict(saved["config"]) != cfg:
-            raise QbinsError(f"cannot resume {str(out)!r}: its {RESUME_FILE} was written with another config")
+    saved = _load_resume(cfg, out) if resume else None
     seed_everything(cfg.seed)
-    set_threads(cfg.threads)
-    env = make_env(cfg.env, seed=cfg.seed)
-    eval_env = make_env(cfg.env)
+    torch.set_flush_denormal(True)  # Adam moments of dead ReLUs decay into slow subnormal floats
+    threads = ThreadShare(cfg.threads)
+    try:
+        return _train(cfg, out, saved, threads, progress, overwrite, resume)
+    finally:
+        threads.close()
+
+
+def _train(cfg: Config, out: Path | None, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
+    env, eval_env = make_env(cfg.env, seed=cfg.seed), make_env(cfg.env)
     obs_dim, act_dim = dims(env)
     bound = step_bound(cfg, env)
     check_can_update(cfg, bound)
     if out is not None and not resume:
         prepare_run_dir(out, overwrite)
     agent = build_agent(cfg, obs_dim, act_dim)
+    compiled, compile_reason = decide_compile(cfg.compile, cfg.device, bound - min(cfg.warmup_steps, bound))
+    if compiled and getattr(agent, "compiled", None) is None:
+        agent.enable_compile()
+    if progress is not False and cfg.compile == "auto" and not compiled:
+        print(f"qbins: eager update: {compile_reason}", file=sys.stderr, flush=True)
     buffer = ReplayBuffer(min(cfg.buffer_size, max(bound, 1)), obs_dim, act_dim, cfg.gamma, cfg.device)
     sampler = torch.Generator().manual_seed(cfg.seed)
     obs, _ = env.reset(seed=cfg.seed)
@@ -290,90 +347,77 @@ def train(
     elif out is not None:
         io.write_json(out / "config.json", cfg.to_dict())
     tb = _tb_writer(out, purge_step=state.step + 1 if saved is not None else None)
-
-    def log(split: str, step: int, episode: int, wall: float, metrics: dict[str, float]) -> None:
-        for k, v in metrics.items():
-            state.rows.append(dict(split=split, step=step, episode=episode, wall_time_s=wall, metric=k, value=float(v)))
-            if tb is not None:
-                tb.add_scalar(f"{split}/{k}", v, step)
-
+    record = _Recorder(state.rows, tb)
     bar = _Progress(bound, f"{cfg.agent}/{cfg.env}/seed{cfg.seed}", progress, initial=state.step)
     agent.reset_noise()
     clock = _Clock(state, agent)
-    ep_return, ep_len = 0.0, 0
-    sums: dict[str, torch.Tensor] = {}
-    counts: dict[str, int] = defaultdict(int)
-    ep_start = clock.now()
+    ep = Episode(clock.now())
     _check_finite_step(state.step, state.episode + 1, obs, 0.0)
     while state.step < cfg.steps and not (cfg.episodes and state.episode >= cfg.episodes):
         state.step += 1
         step = state.step
-        # collect
-        action = env.action_space.sample() if step <= cfg.warmup_steps else agent.act(obs, deterministic=False)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        _check_finite_step(step, state.episode + 1, next_obs, reward)
-        buffer.add(obs, action, reward, next_obs, terminated)
-        ep_return += float(reward)
-        ep_len += 1
-        obs = next_obs
+        obs, reward, terminated, truncated = collect(cfg, env, agent, buffer, obs, step, state.episode + 1)
+        ep.add_step(reward)
         if cfg.support == "auto" and step <= cfg.warmup_steps:
             set_auto_support(state, agent, cfg, step, float(reward), terminated or truncated)
         if step == cfg.warmup_steps:
             state.learn_start_s = clock.now()
-        # update
-        if step > cfg.warmup_steps and len(buffer) >= cfg.batch_size:
-            for k, v in agent.update(buffer.sample(cfg.batch_size, sampler)).items():
-                sums[k] = sums[k] + v if k in sums else v
-                counts[k] += 1
-        # record
-        if terminated or truncated:
-            now = clock.now()
-            ep_time = now - ep_start
+        ep.add_update(update(cfg, agent, buffer, sampler, step))
+        if terminated or truncated:  # record the episode
+            ep_time = clock.now() - ep.start_s
             state.train_time_s += ep_time
             state.episode += 1
-            metrics = {
-                "return": ep_return,
-                "length": ep_len,
-                "episode_time_s": ep_time,
-                "train_time_s": state.train_time_s,
-            }
-            metrics.update({k: (sums[k] / counts[k]).item() for k in sums})  # one sync per episode
+            metrics = ep.metrics(ep_time, state.train_time_s)
             _check_finite_episode(step, state.episode, metrics, agent)
-            log("train", step, state.episode, state.train_time_s, metrics)
+            record("train", step, state.episode, state.train_time_s, metrics)
             buffer.end_episode(bool(terminated))
-            state.last_return = ep_return
-            sums, counts = {}, defaultdict(int)
-        # evaluate (its own env, seeded: it consumes none of the training RNGs)
+            state.last_return = ep.ret
+            threads.refresh()
         if cfg.eval_every and step % cfg.eval_every == 0:
             t0 = time.perf_counter()
-            r = run_episodes(agent, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET + step)
+            metrics = evaluate(cfg, agent, eval_env, step)
             clock.eval_s += time.perf_counter() - t0
-            log("eval", step, state.episode, state.train_time_s, {"return_mean": r.mean(), "return_std": r.std()})
-        # checkpoint at an episode end (before the next reset, so the env's RNG is all its state), reset
-        if terminated or truncated:
+            record("eval", step, state.episode, state.train_time_s, metrics)
+        if terminated or truncated:  # checkpoint before the reset (the env's RNG is then all its state)
             if out is not None and cfg.checkpoint_every and step - state.last_checkpoint >= cfg.checkpoint_every:
                 state.last_checkpoint = step
                 _save_resume(out, cfg, state, clock, agent, buffer, env, sampler)
             obs, _ = env.reset()
             _check_finite_step(step, state.episode + 1, obs, 0.0)
             agent.reset_noise()
-            ep_return, ep_len = 0.0, 0
-            ep_start = clock.now()
+            ep = Episode(clock.now())
         bar.update(step, state.last_return)
     bar.close()
-    if ep_len:
-        state.train_time_s += clock.now() - ep_start
+    if ep.length:
+        state.train_time_s += clock.now() - ep.start_s
     summary = summarise(cfg, state, clock, agent, eval_env)
+    summary.update(compiled=compiled, compile_reason=compile_reason, precision_used=agent.precision)
+    if agent.precision != cfg.precision:
+        summary["warnings"] = [*summary.get("warnings", []), agent.precision_reason]
     env.close()
     eval_env.close()
     if out is not None:
-        io.write_csv(out / "metrics.csv", pd.DataFrame(state.rows, columns=METRIC_COLUMNS))
-        io.write_torch(out / "checkpoint.pt", checkpoint(agent, cfg))
-        io.write_json(out / "summary.json", summary)
-        (out / RESUME_FILE).unlink(missing_ok=True)  # the run is finished: its resume state is not needed
+        _write_run(out, cfg, state, agent, summary)
     if tb is not None:
         tb.close()
     return summary, agent
+
+
+def _load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
+    if out is None or not (out / RESUME_FILE).is_file():
+        raise QbinsError(f"cannot resume {str(out)!r}: it has no {RESUME_FILE} (checkpoint_every=0, or killed early)")
+    saved = load_torch(out / RESUME_FILE)
+    if Config.from_dict(saved["config"]) != cfg:
+        raise QbinsError(f"cannot resume {str(out)!r}: its {RESUME_FILE} was written with another config")
+    return saved
+
+
+def _write_run(out: Path, cfg: Config, state: LoopState, agent, summary: dict[str, Any]) -> None:
+    """The run's files; summary.json last (its presence means the run finished)."""
+    io.write_csv(out / "metrics.csv", pd.DataFrame(state.rows, columns=METRIC_COLUMNS))
+    io.write_torch(out / "checkpoint.pt", checkpoint(agent, cfg))
+    io.write_json(out / "summary.json", summary)
+    (out / RESUME_FILE).unlink(missing_ok=True)  # the run is finished: its resume state is not needed
 
 
 def set_auto_support(state: LoopState, agent, cfg: Config, step: int, reward: float, ended: bool) -> None:

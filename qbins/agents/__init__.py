@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -12,6 +13,7 @@ from qbins.agents.sac import SACAgent
 from qbins.config import Config
 from qbins.critics import CategoricalCritic, GaussianCritic, ScalarCritic
 from qbins.errors import QbinsError
+from qbins.fastpath import decide_precision
 
 
 @dataclass(frozen=True)
@@ -98,8 +100,15 @@ def get_agent_spec(name: str) -> AgentSpec:
 
 
 def build_agent(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    """Build the agent named by ``cfg.agent`` for the given observation/action sizes."""
+    """Build the agent named by ``cfg.agent`` for the given observation/action sizes.
+
+    ``compile=true`` compiles its update here; ``compile=auto`` is resolved by the training loop,
+    which knows the run's length (``qbins.fastpath.decide_compile``). ``precision=bf16`` falls
+    back to fp32, with a warning, where bf16 matmuls are slower than fp32 ones."""
     agent = get_agent_spec(cfg.agent).build(cfg, obs_dim, act_dim).to(cfg.device)
-    if cfg.compile:
+    agent.precision, agent.precision_reason = decide_precision(cfg.precision, cfg.device)
+    if agent.precision != cfg.precision:
+        warnings.warn(agent.precision_reason, stacklevel=2)
+    if cfg.compile is True:
         agent.enable_compile()
     return agent

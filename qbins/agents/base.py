@@ -40,6 +40,7 @@ class Agent(nn.Module):
         super().__init__()
         self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
         self.n_updates = 0
+        self.precision, self.precision_reason = cfg.precision, f"precision={cfg.precision}"  # set by build_agent
 
     @property
     def device(self) -> torch.device:
@@ -67,7 +68,7 @@ class Agent(nn.Module):
 
         With ``precision="bf16"`` the matmuls run under bfloat16 autocast (parameters, gradients
         and Adam stay float32)."""
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16"):
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             return self._update(batch)
 
     def _update(self, batch: Batch) -> dict[str, Tensor]:

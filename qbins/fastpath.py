@@ -1,0 +1,164 @@
+"""The fast path, decided once per run: compiled updates (``compile=auto``) and bf16 that pays.
+
+``decide_compile`` compiles wherever a working compiler exists and the run makes enough
+updates to repay compiling; ``decide_precision`` keeps ``precision=bf16`` only where this
+machine's bf16 matmuls are not slower than its fp32 ones (CPUs without AVX512-BF16 or AMX
+emulate bf16 matmuls, tens of times slower). Both return the choice and a one-line reason,
+which the run prints and records in its summary (``compiled``, ``precision_used``).
+"""
+
+from __future__ import annotations
+
+import functools
+import shutil
+import time
+
+import torch
+
+# Compiling the update costs ~1-2 s with a warm inductor cache and 10-30 s cold (measured on a
+# 2-core AMD EPYC, torch 2.13); it saves ~0.5 ms (that EPYC) to ~1.2 ms (an Intel Xeon with AMX)
+# per update of the default 256x256 networks. 10,000 updates repay a cold compile on the Intel
+# machine and a warm one everywhere; shorter runs (smoke tests, the test suite) stay eager.
+COMPILE_MIN_UPDATES = 10_000
+# bf16 is kept when its matmuls run at least this fraction of the fp32 rate.
+BF16_MIN_RATIO = 1.0
+
+
+def compiler_problem(device: str) -> str | None:
+    """Why ``torch.compile`` cannot run the update on ``device`` here, or None when it can."""
+    import torch._dynamo
+
+    if not torch._dynamo.is_dynamo_supported():
+        return "torch.compile does not support this Python"
+    if torch.device(device).type == "cpu":
+        try:
+            from torch._inductor.cpp_builder import get_cpp_compiler
+
+            cxx = get_cpp_compiler()
+        except Exception:  # private API moved or no compiler found: look for one ourselves
+            cxx = next((c for c in ("g++", "c++", "clang++") if shutil.which(c)), None)
+        if not cxx or not shutil.which(cxx):
+            return "no C++ compiler (g++ or clang++) on PATH for torch.compile's CPU backend"
+    return None
+
+
+def decide_compile(compile: bool | str, device: str, updates: int) -> tuple[bool, str]:
+    """``compile`` resolved for a run making ``updates`` gradient updates: (use it, why)."""
+    if compile is True:
+        return True, "compile=true"
+    if compile is False:
+        return False, "compile=false"
+    if updates < COMPILE_MIN_UPDATES:
+        return False, f"{updates} updates are too few to repay compiling (auto compiles from {COMPILE_MIN_UPDATES})"
+    problem = compiler_problem(device)
+    if problem is not None:
+        return False, problem
+    return True, f"compile=auto: {updates} updates repay compiling"
+
+
+def _rate(dtype: torch.dtype, device: torch.device, n: int, seconds: float) -> float:
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    a @ b  # warm-up (kernel selection, first-touch)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync()
+    k, t0 = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - t0) < seconds:
+        a @ b
+        k += 1
+        if k % 8 == 0:
+            sync()
+    sync()
+    return 2.0 * n**3 * k / max(elapsed, 1e-9) / 1e9
+
+
+@functools.cache
+def matmul_rates(device: str = "cpu", n: int = 256, seconds: float = 0.1) -> dict[str, float]:
+    """Measured GFLOP/s of one n x n x n matmul in fp32 and bf16 on ``device`` (current threads)."""
+    d = torch.device(device)
+    return {"fp32": _rate(torch.float32, d, n, seconds), "bf16": _rate(torch.bfloat16, d, n, seconds)}
+
+
+def decide_precision(precision: str, device: str) -> tuple[str, str]:
+    """``precision`` resolved for this machine: (``fp32`` or ``bf16``, why)."""
+    if precision != "bf16" or torch.device(device).type != "cpu":
+        return precision, f"precision={precision}"
+    rates = matmul_rates(device)
+    if rates["bf16"] < BF16_MIN_RATIO * rates["fp32"]:
+        return "fp32", (
+            f"precision=bf16 would be slower here: bf16 matmuls run at {rates['bf16']:.1f} GFLOP/s vs "
+            f"{rates['fp32']:.1f} fp32 (no AVX512-BF16/AMX), so the run uses fp32"
+        )
+    return "bf16", f"precision=bf16: bf16 matmuls {rates['bf16']:.1f} GFLOP/s vs {rates['fp32']:.1f} fp32"
+
+
+class ThreadShare:
+    """``threads=0`` (auto): this process's torch threads follow how many qbins trainers share the CPUs.
+
+    Each training process holds an exclusive ``flock`` on its own file in one per-user directory;
+    ``refresh`` (at the start and at every episode end) counts the files still locked and sets
+    ``torch.set_num_threads(max(1, cpus // trainers))``, ``cpus`` being the CPUs this process may
+    run on (``taskset`` respected, capped at torch's default). Alone, a run keeps every core; two
+    side by side each drop to half instead of spin-waiting on each other's threads (OpenMP
+    busy-waits between parallel regions: on a 2-core machine two 2-thread processes ran 3x slower
+    than two 1-thread ones). An explicit ``threads=N`` is never changed. Thread counts can change
+    float rounding in a matmul: for bit-reproducible runs set ``threads`` explicitly.
+    """
+
+    def __init__(self, threads: int, directory: str | None = None):
+        import os
+        import tempfile
+        from pathlib import Path
+
+        self.fixed = threads > 0
+        self.file = None
+        if self.fixed:
+            torch.set_num_threads(threads)
+            return
+        self.cpus = max(1, min(torch.get_num_threads(), len(os.sched_getaffinity(0))))
+        self.dir = Path(directory or tempfile.gettempdir()) / f"qbins-trainers-{os.getuid()}"
+        try:
+            import fcntl
+
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self.file = open(self.dir / f"{os.getpid()}-{id(self)}", "w")  # noqa: SIM115 (held for the run)
+            fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except (OSError, ImportError):  # no flock (or a read-only temp dir): keep torch's default
+            self.file = None
+        self.refresh()
+
+    def trainers(self) -> int:
+        """qbins training processes holding a lock in the directory (this one included)."""
+        import fcntl
+
+        n = 0
+        for path in self.dir.iterdir():
+            try:
+                with open(path) as fh:
+                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    fcntl.flock(fh, fcntl.LOCK_UN)
+                path.unlink(missing_ok=True)  # nobody holds it: a finished or killed trainer's file
+            except BlockingIOError:
+                n += 1
+            except OSError:
+                continue
+        return max(n, 1)
+
+    def refresh(self) -> int:
+        """Set and return the thread count for the trainers running now."""
+        if self.fixed or self.file is None:
+            return torch.get_num_threads()
+        threads = max(1, self.cpus // self.trainers())
+        if threads != torch.get_num_threads():
+            torch.set_num_threads(threads)
+        return threads
+
+    def close(self) -> None:
+        if self.file is not None:
+            from pathlib import Path
+
+            path = Path(self.file.name)
+            self.file.close()  # releases the lock
+            path.unlink(missing_ok=True)
+            self.file = None
+            torch.set_num_threads(self.cpus)

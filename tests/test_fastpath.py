@@ -1,0 +1,80 @@
+"""compile=auto and the bf16 check: what they choose, why, and that a run records it."""
+
+import subprocess
+import sys
+
+import pytest
+
+import qbins
+from qbins import fastpath
+from qbins.agents import build_agent
+from qbins.config import Config, parse_value
+from qbins.errors import QbinsError
+from tests.helpers import TINY_RUN
+
+
+def test_compile_field_accepts_true_false_auto_only():
+    assert Config().compile == "auto"
+    for v in (True, False, "auto"):
+        assert Config(compile=v).compile == v
+    for bad in ("yes", "false", 1, None):
+        with pytest.raises(QbinsError, match="compile=.*expected true, false or auto"):
+            Config(compile=bad)
+    assert parse_value("compile", "auto") == "auto"
+    assert parse_value("compile", "false") is False and parse_value("compile", "1") is True
+    with pytest.raises(QbinsError, match="compile='maybe' is invalid"):
+        parse_value("compile", "maybe")
+
+
+def test_decide_compile_rules(monkeypatch):
+    n = fastpath.COMPILE_MIN_UPDATES
+    assert fastpath.decide_compile(True, "cpu", 10) == (True, "compile=true")
+    assert fastpath.decide_compile(False, "cpu", 10**7) == (False, "compile=false")
+    use, why = fastpath.decide_compile("auto", "cpu", n - 1)
+    assert not use and f"{n - 1} updates are too few" in why
+    monkeypatch.setattr(fastpath, "compiler_problem", lambda device: None)
+    assert fastpath.decide_compile("auto", "cpu", n)[0]
+    monkeypatch.setattr(fastpath, "compiler_problem", lambda device: "no C++ compiler")
+    assert fastpath.decide_compile("auto", "cpu", 10 * n) == (False, "no C++ compiler")
+
+
+def test_compiler_problem_without_a_cxx(monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    assert "no C++ compiler" in fastpath.compiler_problem("cpu")
+
+
+def test_short_auto_run_is_eager_and_says_so(tmp_path):
+    run = qbins.train("ce", "Pendulum-v1", out=tmp_path / "r", **TINY_RUN)
+    assert run.summary["compiled"] is False and "too few" in run.summary["compile_reason"]
+    assert run.agent.compiled is None
+    assert run.summary["precision_used"] == "fp32"
+
+
+def test_cli_prints_why_eager_and_no_compile_flag(tmp_path):
+    sets = sum(
+        (["--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}"] for k, v in TINY_RUN.items()), []
+    )
+    cmd = [sys.executable, "-m", "qbins.cli", "train", "--out", str(tmp_path / "a"), *sets]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert [line for line in p.stderr.splitlines() if line.startswith("qbins: eager update: ")]
+    p = subprocess.run([*cmd[:5], str(tmp_path / "b"), *sets, "--no-compile"], capture_output=True, text=True)
+    assert p.returncode == 0 and "eager update" not in p.stderr  # forced eager: nothing to explain
+    assert '"compile_reason": "compile=false"' in p.stdout
+
+
+def test_bf16_falls_back_to_fp32_where_it_is_slower(monkeypatch):
+    monkeypatch.setattr(fastpath, "matmul_rates", lambda device="cpu": {"fp32": 80.0, "bf16": 1.5})
+    cfg = qbins.make_config("ce", "Pendulum-v1", precision="bf16", hidden=(16, 16))
+    with pytest.warns(UserWarning, match=r"bf16 matmuls run at 1\.5 GFLOP/s vs 80\.0 fp32"):
+        agent = build_agent(cfg, 3, 1)
+    assert agent.precision == "fp32"
+    monkeypatch.setattr(fastpath, "matmul_rates", lambda device="cpu": {"fp32": 40.0, "bf16": 90.0})
+    assert build_agent(cfg, 3, 1).precision == "bf16"
+
+
+def test_matmul_rates_are_positive():
+    rates = fastpath.matmul_rates("cpu", n=64, seconds=0.01)
+    assert rates["fp32"] > 0 and rates["bf16"] > 0
