@@ -1,0 +1,111 @@
+"""The training loop's parts, each alone: Episode sums, collect, update, evaluate, and ThreadShare."""
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+import qbins
+from qbins.agents import build_agent
+from qbins.buffer import ReplayBuffer
+from qbins.envs import make_env
+from qbins.fastpath import ThreadShare
+from qbins.loop import Episode, collect, evaluate, update
+
+
+def test_episode_means_update_metrics_and_sums_rewards():
+    ep = Episode(start_s=2.0)
+    for r in (-1.0, -2.5, 0.5):
+        ep.add_step(r)
+    ep.add_update({"critic_loss": torch.tensor(1.0)})
+    ep.add_update({"critic_loss": torch.tensor(3.0), "actor_loss": torch.tensor(-4.0)})
+    ep.add_update({})  # a step without an update (warm-up) adds nothing
+    m = ep.metrics(time_s=1.5, train_time_s=10.0)
+    assert m == {
+        "return": -3.0,
+        "length": 3,
+        "episode_time_s": 1.5,
+        "train_time_s": 10.0,
+        "critic_loss": 2.0,
+        "actor_loss": -4.0,
+    }
+
+
+@pytest.fixture
+def parts():
+    cfg = qbins.make_config("ce", "Pendulum-v1", warmup_steps=3, batch_size=2, hidden=(8, 8), eval_episodes=1)
+    env = make_env(cfg.env, seed=0)
+    agent = build_agent(cfg, 3, 1)
+    buffer = ReplayBuffer(100, 3, 1, cfg.gamma)
+    return cfg, env, agent, buffer
+
+
+def test_collect_stores_the_transition_it_returns(parts):
+    cfg, env, agent, buffer = parts
+    obs, _ = env.reset(seed=0)
+    next_obs, reward, terminated, truncated = collect(cfg, env, agent, buffer, obs, step=1, episode=1)
+    assert len(buffer) == 1 and not terminated and not truncated
+    np.testing.assert_allclose(buffer.obs[0].numpy(), obs, rtol=1e-6)
+    np.testing.assert_allclose(buffer.next_obs[0].numpy(), next_obs, rtol=1e-6)
+    assert float(buffer.reward[0]) == pytest.approx(reward)
+
+
+def test_update_waits_for_the_warmup_and_a_batch(parts):
+    cfg, env, agent, buffer = parts
+    sampler = torch.Generator().manual_seed(0)
+    obs, _ = env.reset(seed=0)
+    for step in range(1, 4):
+        obs, *_ = collect(cfg, env, agent, buffer, obs, step, 1)
+        assert update(cfg, agent, buffer, sampler, step) == {}  # warm-up
+    obs, *_ = collect(cfg, env, agent, buffer, obs, 4, 1)
+    metrics = update(cfg, agent, buffer, sampler, 4)
+    assert "critic_loss" in metrics and agent.n_updates == 1
+
+
+def test_evaluate_is_seeded_by_the_step(parts):
+    cfg, env, agent, _ = parts
+    eval_env = make_env(cfg.env)
+    a, b, c = evaluate(cfg, agent, eval_env, 10), evaluate(cfg, agent, eval_env, 10), evaluate(cfg, agent, eval_env, 11)
+    assert a == b and a != c
+
+
+def test_thread_share_counts_live_trainers_only(tmp_path):
+    cpus = torch.get_num_threads()
+    first = ThreadShare(0, directory=str(tmp_path))
+    try:
+        assert first.trainers() == 1 and first.refresh() == max(1, first.cpus)
+        (first.dir / "stale-file").write_text("")  # a killed trainer's file: nobody holds its lock
+        # another process holding a lock counts; it is gone once that process ends
+        code = textwrap.dedent(
+            f"""
+            import fcntl, sys, time
+            fh = open({str(first.dir / "other")!r}, "w")
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            print("locked", flush=True)
+            sys.stdin.readline()
+            """
+        )
+        other = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert other.stdout.readline().strip() == "locked"
+        assert first.trainers() == 2
+        assert not (first.dir / "stale-file").exists()
+        assert first.refresh() == max(1, first.cpus // 2)
+        other.communicate("\n")
+        assert first.trainers() == 1 and first.refresh() == max(1, first.cpus)
+    finally:
+        first.close()
+    assert not any(first.dir.iterdir()) and torch.get_num_threads() == min(cpus, first.cpus)
+
+
+def test_explicit_threads_are_never_changed(tmp_path):
+    before = torch.get_num_threads()
+    try:
+        share = ThreadShare(1, directory=str(tmp_path))
+        assert torch.get_num_threads() == 1 and share.refresh() == 1
+        share.close()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
