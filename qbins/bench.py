@@ -43,7 +43,8 @@ def _filled_agent(agent_name: str, batch: int, **overrides):
     from qbins.agents import build_agent
     from qbins.buffer import ReplayBuffer
 
-    cfg = qbins.make_config(agent_name, ENV, batch_size=batch, **overrides)
+    cfg = qbins.make_config(agent_name, ENV, **{"batch_size": batch, **overrides})
+
     agent = build_agent(cfg, 3, 1)
     buf = ReplayBuffer(5000, 3, 1, cfg.gamma)
     for _ in range(5000):
@@ -53,6 +54,7 @@ def _filled_agent(agent_name: str, batch: int, **overrides):
 
 def update_rate(agent_name: str, updates: int, batch: int = 256, **overrides) -> float:
     overrides.setdefault("compile", default_compile(agent_name, **overrides))
+    batch = overrides.get("batch_size", batch)
     agent, buf = _filled_agent(agent_name, batch, **overrides)
     g = torch.Generator().manual_seed(0)
     for _ in range(20):
@@ -68,6 +70,7 @@ def update_flops(agent_name: str, batch: int = 256, **overrides) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
     overrides.pop("compile", None)  # count the eager update's FLOPs (the compiled one does the same maths)
+    batch = overrides.get("batch_size", batch)
     agent, buf = _filled_agent(agent_name, batch, **overrides)
     delay = agent.cfg.policy_delay
     with FlopCounterMode(display=False) as fc:
@@ -191,9 +194,9 @@ def run_bench(
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     peak = matmul_gflops()
-    rates = matmul_rates()
+    mm = matmul_rates()
     print(
-        f"machine: {cpu_model()}; matmul 256^3: fp32 {rates['fp32']:.1f} GFLOP/s, bf16 {rates['bf16']:.1f}", flush=True
+        f"machine: {cpu_model()}; matmul 256^3: fp32 {mm['fp32']:.1f} GFLOP/s, bf16 {mm['bf16']:.1f}", flush=True
     )
     rows: list[dict[str, Any]] = []
     variants = [(v, *parse_variant(v)) for v in agents]
@@ -237,8 +240,8 @@ def run_bench(
         table["x_sb3_sac"] = table.env_steps_per_s / ref.iloc[0]
     table.attrs = {
         "peak_gflops": peak,
-        "matmul256_fp32_gflops": rates["fp32"],
-        "matmul256_bf16_gflops": rates["bf16"],
+        "matmul256_fp32_gflops": mm["fp32"],
+        "matmul256_bf16_gflops": mm["bf16"],
         "machine": f"{cpu_model()}, {platform.platform()}, {torch.get_num_threads()} torch threads",
         "torch": torch.__version__,
         "steps": steps,

@@ -57,7 +57,9 @@ class Config:
     checkpoint_every: int = _f(
         10_000, "save everything needed to resume the run every N steps, at the next episode end (0: never)"
     )
-    threads: int = _f(0, "torch intra-op threads (0: torch's default; 1 per process when several run)")
+    threads: int = _f(
+        0, "torch intra-op threads (0: shared: the CPUs divided among the qbins trainers running; N: exactly N)"
+    )
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
     actor_lr: float = _f(3e-4, "actor Adam learning rate (Table 2)")
     critic_lr: float = _f(3e-4, "critic Adam learning rate (Table 2)")

@@ -16,9 +16,10 @@ import time
 import torch
 
 # Compiling the update costs ~1-2 s with a warm inductor cache and 10-30 s cold (measured on a
-# 2-core AMD EPYC, torch 2.13); it saves ~0.5 ms (that EPYC) to ~1.2 ms (an Intel Xeon with AMX)
-# per update of the default 256x256 networks. 10,000 updates repay a cold compile on the Intel
-# machine and a warm one everywhere; shorter runs (smoke tests, the test suite) stay eager.
+# 2-core AMD EPYC, torch 2.13); per `ce` update of the default 2x256 networks it saves ~0.5 ms at
+# one thread and 2.2 ms at two there (161 -> 251 updates/s), 1.2 ms on an Intel Xeon with AMX.
+# 10,000 updates repay a cold compile at two threads and a warm one everywhere; shorter runs
+# (smoke tests, the test suite) stay eager.
 COMPILE_MIN_UPDATES = 10_000
 # bf16 is kept when its matmuls run at least this fraction of the fp32 rate.
 BF16_MIN_RATIO = 1.0
