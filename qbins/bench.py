@@ -195,9 +195,7 @@ def run_bench(
     torch.set_flush_denormal(True)
     peak = matmul_gflops()
     mm = matmul_rates()
-    print(
-        f"machine: {cpu_model()}; matmul 256^3: fp32 {mm['fp32']:.1f} GFLOP/s, bf16 {mm['bf16']:.1f}", flush=True
-    )
+    print(f"machine: {cpu_model()}; matmul 256^3: fp32 {mm['fp32']:.1f} GFLOP/s, bf16 {mm['bf16']:.1f}", flush=True)
     rows: list[dict[str, Any]] = []
     variants = [(v, *parse_variant(v)) for v in agents]
     contenders = [
