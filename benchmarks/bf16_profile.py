@@ -35,8 +35,10 @@ def profile_precision(precision: str, updates: int, compile: bool) -> None:
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
     share = lambda names: 100 * sum(e.self_cpu_time_total for e in events if e.key in names) / total  # noqa: E731
-    print(f"\n== ce {precision} {'compiled' if compile else 'eager'}: {rate:.1f} updates/s; self CPU time: "
-          f"matmuls {share(MATMULS):.1f}%, casts {share(CASTS):.1f}%")
+    print(
+        f"\n== ce {precision} {'compiled' if compile else 'eager'}: {rate:.1f} updates/s; self CPU time: "
+        f"matmuls {share(MATMULS):.1f}%, casts {share(CASTS):.1f}%"
+    )
     print(events.table(sort_by="self_cpu_time_total", row_limit=12))
 
 

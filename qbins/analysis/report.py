@@ -259,13 +259,25 @@ def tests_table(study: Study) -> pd.DataFrame:
 
 
 # --- claims -----------------------------------------------------------------------------------
+def _steps_text(steps) -> str:
+    steps = sorted({int(x) for x in steps})
+    if len(steps) <= 3:
+        return "/".join(f"{s:,}" for s in steps)
+    return f"{steps[0]:,}-{steps[-1]:,}"
+
+
 def _scale(study: Study, envs=None) -> str:
     r = study.runs if envs is None else study.runs[study.runs.env.isin(envs)]
     if r.empty:
         return "-"
     seeds = r.groupby(["env", "label"]).seed.nunique().min()
-    steps = sorted(set(r.total_steps))
-    return f"{r.env.nunique()} task(s), {seeds} seeds, {'/'.join(f'{s:,}' for s in steps)} steps"
+    c = study.configs if envs is None else study.configs[study.configs.env.isin(envs)]
+    eps = sorted({int(e) for e in c.get("episodes", pd.Series(dtype=float)).fillna(0)} - {0})
+    if eps:
+        budget = f"{'/'.join(map(str, eps))} episodes ({_steps_text(r.total_steps)} steps)"
+    else:
+        budget = f"{_steps_text(r.total_steps)} steps"
+    return f"{r.env.nunique()} task(s), {seeds} seeds, {budget}"
 
 
 # --- the report -------------------------------------------------------------------------------
@@ -291,7 +303,7 @@ def _budget_text(study: Study) -> str:
         "(20k / 50k / 500k / 500k steps) as the other reading (the `zoo` preset). "
     )
     if eps and eps != [0]:
-        steps = r"/".join(f"{int(x):,}" for x in sorted(set(study.runs.total_steps)))
+        steps = "; ".join(f"{env} {_steps_text(g.total_steps)}" for env, g in study.runs.groupby("env", sort=False))
         return base + f"These runs: {', '.join(map(str, eps))} training episodes each (env steps taken: {steps})."
     return base + f"These runs: step budgets of {'/'.join(f'{int(x):,}' for x in sorted(set(c.steps)))} steps."
 
