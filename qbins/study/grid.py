@@ -74,8 +74,10 @@ CRITIC_OPTIONS: dict[str, dict[str, Any]] = {
     "layer_norm": dict(layer_norm=True),
     "auto_support": dict(support="auto"),
 }
-# The two single options that helped most on Pendulum (docs/critic-ablation.md) go on to LunarLander.
-CRITIC_LUNAR_OPTIONS = ("hl_gauss", "neutral")
+# The two single options that helped most on Pendulum go on to LunarLander (docs/critic-ablation.md):
+# no option moved the final return there (seeds 1-5, all within 3 of ce's -149.3), so they are
+# ranked by Q MAE: neutral start 5.8 and automatic support 200.4 against ce's 303.6.
+CRITIC_LUNAR_OPTIONS = ("neutral", "auto_support")
 CRITIC_BUDGETS = {
     "Pendulum-v1": dict(steps=10_000, eval_every=2_000, eval_episodes=5, test_episodes=20),
     "LunarLanderContinuous-v3": dict(steps=50_000, eval_every=10_000, eval_episodes=5, test_episodes=20),
