@@ -22,20 +22,9 @@ import torch
 
 from qbins import io
 from qbins.evaluation import cpu_model
-from qbins.fastpath import matmul_rates
+from qbins.fastpath import matmul_rate, matmul_rates
 
 ENV = "Pendulum-v1"
-
-
-def matmul_gflops(n: int = 1024, repeats: int = 20) -> float:
-    """Measured fp32 matmul GFLOP/s of this machine (square n x n)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    for _ in range(3):
-        a @ b
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
 def _filled_agent(agent_name: str, batch: int, **overrides):
@@ -44,7 +33,6 @@ def _filled_agent(agent_name: str, batch: int, **overrides):
     from qbins.buffer import ReplayBuffer
 
     cfg = qbins.make_config(agent_name, ENV, **{"batch_size": batch, **overrides})
-
     agent = build_agent(cfg, 3, 1)
     buf = ReplayBuffer(5000, 3, 1, cfg.gamma)
     for _ in range(5000):
@@ -54,8 +42,8 @@ def _filled_agent(agent_name: str, batch: int, **overrides):
 
 def update_rate(agent_name: str, updates: int, batch: int = 256, **overrides) -> float:
     overrides.setdefault("compile", default_compile(agent_name, **overrides))
-    batch = overrides.get("batch_size", batch)
     agent, buf = _filled_agent(agent_name, batch, **overrides)
+    batch = agent.cfg.batch_size  # a variant may set its own
     g = torch.Generator().manual_seed(0)
     for _ in range(20):
         agent.update(buf.sample(batch, g))
@@ -70,8 +58,8 @@ def update_flops(agent_name: str, batch: int = 256, **overrides) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
     overrides.pop("compile", None)  # count the eager update's FLOPs (the compiled one does the same maths)
-    batch = overrides.get("batch_size", batch)
     agent, buf = _filled_agent(agent_name, batch, **overrides)
+    batch = agent.cfg.batch_size  # a variant may set its own
     delay = agent.cfg.policy_delay
     with FlopCounterMode(display=False) as fc:
         for _ in range(delay):
@@ -193,7 +181,7 @@ def run_bench(
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
-    peak = matmul_gflops()
+    peak = matmul_rate(torch.float32, n=1024, seconds=0.2)
     mm = matmul_rates()
     print(f"machine: {cpu_model()}; matmul 256^3: fp32 {mm['fp32']:.1f} GFLOP/s, bf16 {mm['bf16']:.1f}", flush=True)
     rows: list[dict[str, Any]] = []

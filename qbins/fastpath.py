@@ -10,8 +10,11 @@ which the run prints and records in its summary (``compiled``, ``precision_used`
 from __future__ import annotations
 
 import functools
+import os
 import shutil
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -57,27 +60,31 @@ def decide_compile(compile: bool | str, device: str, updates: int) -> tuple[bool
     return True, f"compile=auto: {updates} updates repay compiling"
 
 
-def _rate(dtype: torch.dtype, device: torch.device, n: int, seconds: float) -> float:
-    a = torch.randn(n, n, device=device).to(dtype)
-    b = torch.randn(n, n, device=device).to(dtype)
+def matmul_rate(dtype: torch.dtype = torch.float32, device: str = "cpu", n: int = 256, seconds: float = 0.1) -> float:
+    """Measured GFLOP/s of an n x n x n matmul in ``dtype`` on ``device`` (current threads)."""
+    d = torch.device(device)
+    a = torch.randn(n, n, device=d).to(dtype)
+    b = torch.randn(n, n, device=d).to(dtype)
     a @ b  # warm-up (kernel selection, first-touch)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync = torch.cuda.synchronize if d.type == "cuda" else (lambda: None)
     sync()
     k, t0 = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - t0) < seconds:
+    while time.perf_counter() - t0 < seconds:
         a @ b
         k += 1
         if k % 8 == 0:
             sync()
     sync()
-    return 2.0 * n**3 * k / max(elapsed, 1e-9) / 1e9
+    return 2.0 * n**3 * k / max(time.perf_counter() - t0, 1e-9) / 1e9
 
 
 @functools.cache
 def matmul_rates(device: str = "cpu", n: int = 256, seconds: float = 0.1) -> dict[str, float]:
     """Measured GFLOP/s of one n x n x n matmul in fp32 and bf16 on ``device`` (current threads)."""
-    d = torch.device(device)
-    return {"fp32": _rate(torch.float32, d, n, seconds), "bf16": _rate(torch.bfloat16, d, n, seconds)}
+    return {
+        "fp32": matmul_rate(torch.float32, device, n, seconds),
+        "bf16": matmul_rate(torch.bfloat16, device, n, seconds),
+    }
 
 
 def decide_precision(precision: str, device: str) -> tuple[str, str]:
@@ -107,10 +114,6 @@ class ThreadShare:
     """
 
     def __init__(self, threads: int, directory: str | None = None):
-        import os
-        import tempfile
-        from pathlib import Path
-
         self.fixed = threads > 0
         self.file = None
         if self.fixed:
@@ -156,8 +159,6 @@ class ThreadShare:
 
     def close(self) -> None:
         if self.file is not None:
-            from pathlib import Path
-
             path = Path(self.file.name)
             self.file.close()  # releases the lock
             path.unlink(missing_ok=True)
