@@ -2,6 +2,7 @@
 
 import qbins
 run = qbins.train("ce", "Pendulum-v1", seed=1, steps=20_000, out="runs/ce")
+runs = qbins.train_population("ce", "Pendulum-v1", seeds=range(1, 9), out="runs/ce8")  # runs/ce8/seed_<n>
 run = qbins.load("runs/ce")
 action = run.predict(obs)            # in the env's own action bounds
 returns = run.evaluate(episodes=100)  # deterministic test episodes
@@ -24,6 +25,7 @@ from qbins.errors import QbinsError
 from qbins.evaluation import evaluate_agent
 from qbins.loop import TEST_SEED_OFFSET, load_into, load_torch
 from qbins.loop import train as _train
+from qbins.loop import train_population as _train_population
 
 
 @dataclass
@@ -76,6 +78,33 @@ def train(
     cfg = agent if isinstance(agent, Config) else make_config(agent, env, **overrides)
     summary, trained = _train(cfg, out, progress=progress, overwrite=overwrite)
     return Run(cfg, trained, summary, Path(out) if out is not None else None)
+
+
+def train_population(
+    agent: str | Config = "ce",
+    env: str = "Pendulum-v1",
+    seeds=(1, 2, 3, 4),
+    out: str | Path | None = None,
+    progress: bool | None = False,
+    overwrite: bool = False,
+    **overrides: Any,
+) -> list[Run]:
+    """Train several seeds of one config in one process (their updates batched, one matmul per
+    layer for all seeds); seed ``n`` is written to ``out/seed_<n>`` exactly as ``train`` writes a
+    run. Returns one Run per seed; raises the first seed's error if any seed failed (the others'
+    run directories are complete)."""
+    base = agent if isinstance(agent, Config) else make_config(agent, env, **overrides)
+    seeds = [int(s) for s in seeds]
+    cfgs = [base.replace(seed=s) for s in seeds]
+    outs = [Path(out) / f"seed_{s}" for s in seeds] if out is not None else None
+    results = _train_population(cfgs, outs, progress=progress, overwrite=overwrite)
+    for result, _ in results:
+        if isinstance(result, BaseException):
+            raise result
+    return [
+        Run(c, a, r, Path(o) if o is not None else None)
+        for c, (r, a), o in zip(cfgs, results, outs or [None] * len(cfgs))
+    ]
 
 
 def resume(run_dir: str | Path, progress: bool | None = False) -> Run:

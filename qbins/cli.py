@@ -119,6 +119,7 @@ def _study(args: argparse.Namespace) -> int:
         workers=args.workers,
         address=args.address,
         rerun_changed=getattr(args, "rerun_changed", False),
+        population=getattr(args, "population", 1),
     )
     print(
         f"study: {len(specs)} runs in {out} ({time.perf_counter() - t0:.0f}s this invocation); index: {out}/results.csv"
@@ -160,6 +161,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         address=None,
         dry_run=False,
         rerun_changed=False,
+        population=args.population,
     )
     rc = _study(args_study)
     report_out = args.report_out or str(Path(study_out) / "report")
@@ -253,6 +255,13 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", default=None, help="study directory (default runs/study-PRESET)")
     st.add_argument("--executor", choices=["local", "ray"], default="local")
     st.add_argument("--workers", type=int, default=None, help="local processes (default: number of cores)")
+    st.add_argument(
+        "--population",
+        type=int,
+        default=1,
+        metavar="S",
+        help="train up to S seeds of one (task, agent) in one process, their updates batched (default 1)",
+    )
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     st.add_argument("--dry-run", action="store_true", help="list the runs, do not train")
     st.add_argument(
@@ -277,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     rr.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field in every run")
     rr.add_argument("--executor", choices=["local", "ray"], default="local")
     rr.add_argument("--workers", type=int, default=None)
+    rr.add_argument("--population", type=int, default=1, metavar="S", help="seeds per process (see study)")
     rr.set_defaults(func=_reproduce)
 
     b = sub.add_parser("bench", help="time qbins agents and SB3 / sbx peers side by side on this machine")

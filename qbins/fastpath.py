@@ -63,8 +63,9 @@ def decide_compile(compile: bool | str, device: str, updates: int) -> tuple[bool
 def matmul_rate(dtype: torch.dtype = torch.float32, device: str = "cpu", n: int = 256, seconds: float = 0.1) -> float:
     """Measured GFLOP/s of an n x n x n matmul in ``dtype`` on ``device`` (current threads)."""
     d = torch.device(device)
-    a = torch.randn(n, n, device=d).to(dtype)
-    b = torch.randn(n, n, device=d).to(dtype)
+    g = torch.Generator(device=d).manual_seed(0)  # its own stream: measuring never moves a run's RNG
+    a = torch.randn(n, n, device=d, generator=g).to(dtype)
+    b = torch.randn(n, n, device=d, generator=g).to(dtype)
     a @ b  # warm-up (kernel selection, first-touch)
     sync = torch.cuda.synchronize if d.type == "cuda" else (lambda: None)
     sync()

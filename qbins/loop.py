@@ -9,12 +9,14 @@ bit-identical to the uninterrupted run (timings aside).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import shutil
 import sys
 import time
 import warnings
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -155,11 +157,8 @@ class LoopState:
 class _Clock:
     """Loop seconds: wall time of this session less evaluation and compilation, plus earlier sessions'."""
 
-    def __init__(self, state: LoopState, agent):
-        self.state, self.agent, self.t0, self.eval_s = state, agent, time.perf_counter(), 0.0
-
-    def compile_s(self) -> float:
-        return _compile_time(self.agent)
+    def __init__(self, state: LoopState, compile_s):
+        self.state, self.compile_s, self.t0, self.eval_s = state, compile_s, time.perf_counter(), 0.0
 
     def now(self) -> float:
         return self.state.loop_s_before + time.perf_counter() - self.t0 - self.eval_s - self.compile_s()
@@ -303,25 +302,104 @@ def train(
     resume: bool = False,
 ) -> tuple[dict[str, Any], Any]:
     """Train ``cfg.agent`` on ``cfg.env`` for ``cfg.steps`` steps (or ``cfg.episodes`` episodes);
-    write the run to ``out``.
+    write the run to ``out``. It is ``train_population([cfg], [out])``: a population of one.
 
     ``out`` must not already hold a run unless ``overwrite`` (start again) or ``resume``
     (continue from ``out/resume.pt``). Returns ``(summary, agent)``; the summary is also
-    written to ``out/summary.json``, last and atomically.
+    written to ``out/summary.json``, last and atomically. A run that fails raises.
     """
-    out = Path(out) if out is not None else None
-    check_device_available(cfg.device)
-    saved = _load_resume(cfg, out) if resume else None
-    seed_everything(cfg.seed)
+    [(result, agent)] = train_population([cfg], [out], progress=progress, overwrite=overwrite, resume=resume)
+    if isinstance(result, BaseException):
+        raise result
+    return result, agent
+
+
+def train_population(
+    cfgs: Sequence[Config],
+    outs: Sequence[str | Path | None] | None = None,
+    *,
+    progress: bool | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+) -> list[tuple[dict[str, Any] | BaseException, Any]]:
+    """Train S seeds of one (task, agent) config in one process: a population.
+
+    ``cfgs`` must differ only in ``seed``. Each seed has its own env, replay buffer, RNG streams
+    (its torch stream is swapped in whenever it draws), episode bookkeeping, evaluation and run
+    directory ``outs[k]``, written exactly as ``train`` writes a single run. For S >= 2 the
+    updates of all seeds are one ``torch.func.vmap``-ed function over stacked networks
+    (``qbins.agents.compiled.PopulationUpdate``): seed k's results do not depend on which seeds
+    share its population (bit for bit among populations of one size; across sizes, up to the
+    rounding of differently shaped matmul kernels). A seed that fails (e.g. diverges) stops
+    alone. Returns ``(summary or the exception, agent)`` per seed, in order.
+    """
+    cfgs = list(cfgs)
+    outs = [None] * len(cfgs) if outs is None else [Path(o) if o is not None else None for o in outs]
+    if not cfgs or len(outs) != len(cfgs):
+        raise QbinsError(f"a population needs one out per config: got {len(cfgs)} configs, {len(outs)} outs")
+    base = cfgs[0]
+    for c in cfgs[1:]:
+        if c.replace(seed=base.seed) != base:
+            diff = next(k for k, v in c.to_dict().items() if k != "seed" and v != base.to_dict()[k])
+            raise QbinsError(f"a population's configs may differ only in seed: {diff} differs")
+    seeds = [c.seed for c in cfgs]
+    if len(set(seeds)) != len(seeds):
+        raise QbinsError(f"a population's seeds must differ: got {seeds}")
+    check_device_available(base.device)
+    saved = [_load_resume(c, o) if resume else None for c, o in zip(cfgs, outs)]
+    if resume and len({s["loop"]["step"] for s in saved}) > 1:
+        steps = ", ".join(f"seed {c.seed}: {s['loop']['step']}" for c, s in zip(cfgs, saved))
+        raise QbinsError(f"cannot resume the population: its checkpoints are at different steps ({steps})")
     torch.set_flush_denormal(True)  # Adam moments of dead ReLUs decay into slow subnormal floats
-    threads = ThreadShare(cfg.threads)
+    threads = ThreadShare(base.threads)
     try:
-        return _train(cfg, out, saved, threads, progress, overwrite, resume)
+        return _train(cfgs, outs, saved, threads, progress, overwrite, resume)
     finally:
         threads.close()
 
 
-def _train(cfg: Config, out: Path | None, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
+@dataclass
+class _Member:
+    """One seed of a population: env, agent, buffer, RNG streams, bookkeeping, run directory."""
+
+    cfg: Config
+    out: Path | None
+    env: Any
+    eval_env: Any
+    agent: Any
+    buffer: ReplayBuffer
+    sampler: torch.Generator
+    state: LoopState
+    bound: int
+    obs: Any = None
+    record: Any = None
+    tb: Any = None
+    ep: Episode | None = None
+    rng: torch.Tensor | None = None  # its torch RNG state while other seeds draw (populations only)
+    ended: bool = False  # its episode ended at this step
+    inputs: Any = None  # its last update's inputs
+    result: Any = None  # summary, or the exception that stopped it
+    final: dict[str, Any] | None = None  # its checkpoint when it finished
+
+    def wants_more(self) -> bool:
+        return self.state.step < self.cfg.steps and not (self.cfg.episodes and self.state.episode >= self.cfg.episodes)
+
+
+@contextlib.contextmanager
+def _own_rng(m: _Member):
+    """Draw from ``m``'s own torch stream (a no-op in a population of one)."""
+    if m.rng is None:
+        yield
+        return
+    torch.set_rng_state(m.rng)
+    try:
+        yield
+    finally:
+        m.rng = torch.get_rng_state()
+
+
+def _member(cfg: Config, out: Path | None, saved, overwrite: bool, resume: bool) -> _Member:
+    seed_everything(cfg.seed)
     env, eval_env = make_env(cfg.env, seed=cfg.seed), make_env(cfg.env)
     obs_dim, act_dim = dims(env)
     bound = step_bound(cfg, env)
@@ -329,78 +407,184 @@ def _train(cfg: Config, out: Path | None, saved, threads: ThreadShare, progress,
     if out is not None and not resume:
         prepare_run_dir(out, overwrite)
     agent = build_agent(cfg, obs_dim, act_dim)
-    compiled, compile_reason = decide_compile(cfg.compile, cfg.device, bound - min(cfg.warmup_steps, bound))
-    if compiled and getattr(agent, "compiled", None) is None:
-        agent.enable_compile()
-    if progress is not False and cfg.compile == "auto" and not compiled:
-        print(f"qbins: eager update: {compile_reason}", file=sys.stderr, flush=True)
     buffer = ReplayBuffer(min(cfg.buffer_size, max(bound, 1)), obs_dim, act_dim, cfg.gamma, cfg.device)
     sampler = torch.Generator().manual_seed(cfg.seed)
-    obs, _ = env.reset(seed=cfg.seed)
-    state = LoopState()
+    m = _Member(cfg, out, env, eval_env, agent, buffer, sampler, LoopState(), bound)
+    m.obs, _ = env.reset(seed=cfg.seed)
     if saved is not None:
-        state = LoopState(**saved["loop"])
+        m.state = LoopState(**saved["loop"])
         load_into(agent, saved["agent"])
         buffer.load_state_dict(saved["buffer"])
         _set_rng_state(saved["rng"], env, sampler)
-        obs, _ = env.reset()  # the episode after the checkpoint starts as it did in the original run
+        m.obs, _ = env.reset()  # the episode after the checkpoint starts as it did in the original run
     elif out is not None:
         io.write_json(out / "config.json", cfg.to_dict())
-    tb = _tb_writer(out, purge_step=state.step + 1 if saved is not None else None)
-    record = _Recorder(state.rows, tb)
-    bar = _Progress(bound, f"{cfg.agent}/{cfg.env}/seed{cfg.seed}", progress, initial=state.step)
+    m.tb = _tb_writer(out, purge_step=m.state.step + 1 if saved is not None else None)
+    m.record = _Recorder(m.state.rows, m.tb)
     agent.reset_noise()
-    clock = _Clock(state, agent)
-    ep = Episode(clock.now())
-    _check_finite_step(state.step, state.episode + 1, obs, 0.0)
-    while state.step < cfg.steps and not (cfg.episodes and state.episode >= cfg.episodes):
-        state.step += 1
-        step = state.step
-        obs, reward, terminated, truncated = collect(cfg, env, agent, buffer, obs, step, state.episode + 1)
-        ep.add_step(reward)
-        if cfg.support == "auto" and step <= cfg.warmup_steps:
-            set_auto_support(state, agent, cfg, step, float(reward), terminated or truncated)
-        if step == cfg.warmup_steps:
-            state.learn_start_s = clock.now()
-        ep.add_update(update(cfg, agent, buffer, sampler, step))
-        if terminated or truncated:  # record the episode
-            ep_time = clock.now() - ep.start_s
-            state.train_time_s += ep_time
-            state.episode += 1
-            metrics = ep.metrics(ep_time, state.train_time_s)
-            _check_finite_episode(step, state.episode, metrics, agent)
-            record("train", step, state.episode, state.train_time_s, metrics)
-            buffer.end_episode(bool(terminated))
-            state.last_return = ep.ret
+    m.rng = torch.get_rng_state()  # its torch stream as its single run has it: seeded, then drawn by init
+    return m
+
+
+def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
+    members = [_member(c, o, s, overwrite, resume) for c, o, s in zip(cfgs, outs, saved)]
+    first, cfg = members[0], cfgs[0]
+    compiled, compile_reason = decide_compile(cfg.compile, cfg.device, first.bound - min(cfg.warmup_steps, first.bound))
+    population = None
+    if len(members) == 1:
+        first.rng = None  # the global stream is its own
+        if compiled and getattr(first.agent, "compiled", None) is None:
+            first.agent.enable_compile()
+    else:
+        from qbins.agents.compiled import PopulationUpdate
+
+        for m in members:
+            m.agent.compiled = None
+        population = PopulationUpdate([m.agent for m in members], compile=compiled)
+    if progress is not False and cfg.compile == "auto" and not compiled:
+        print(f"qbins: eager update: {compile_reason}", file=sys.stderr, flush=True)
+    seeds = ",".join(str(c.seed) for c in cfgs)
+    label = f"{cfg.agent}/{cfg.env}/seed{seeds}" if len(cfgs) == 1 else f"{cfg.agent}/{cfg.env}/seeds {seeds}"
+    bar = _Progress(max(m.bound for m in members), label, progress, initial=first.state.step)
+    compile_s = (lambda: population.compile_time_s) if population is not None else (lambda: _compile_time(first.agent))
+    clock = _Clock(first.state, compile_s)
+    for m in members:
+        m.ep = Episode(clock.now())
+        _guard(m, lambda m=m: _check_finite_step(m.state.step, m.state.episode + 1, m.obs, 0.0))
+    extra = dict(compiled=compiled, compile_reason=compile_reason, population_size=len(members))
+    while True:
+        for m in members:
+            if m.result is None and not m.wants_more():
+                _finish(m, clock, extra)
+        active = [m for m in members if m.result is None]
+        if not active:
+            break
+        for m in active:
+            _guard(m, lambda m=m: _collect_step(m, clock))
+        _update_step([m for m in active if m.result is None], members, population)
+        running = [m for m in active if m.result is None]
+        save = bool(running) and all(m.ended and _checkpoint_due(m) for m in running)
+        for m in running:
+            _guard(m, lambda m=m, save=save: _after_step(m, clock, save))
+        if any(m.ended for m in running):
             threads.refresh()
-        if cfg.eval_every and step % cfg.eval_every == 0:
-            t0 = time.perf_counter()
-            metrics = evaluate(cfg, agent, eval_env, step)
-            clock.eval_s += time.perf_counter() - t0
-            record("eval", step, state.episode, state.train_time_s, metrics)
-        if terminated or truncated:  # checkpoint before the reset (the env's RNG is then all its state)
-            if out is not None and cfg.checkpoint_every and step - state.last_checkpoint >= cfg.checkpoint_every:
-                state.last_checkpoint = step
-                _save_resume(out, cfg, state, clock, agent, buffer, env, sampler)
-            obs, _ = env.reset()
-            _check_finite_step(step, state.episode + 1, obs, 0.0)
-            agent.reset_noise()
-            ep = Episode(clock.now())
-        bar.update(step, state.last_return)
+        bar.update(max(m.state.step for m in active), first.state.last_return)
     bar.close()
-    if ep.length:
-        state.train_time_s += clock.now() - ep.start_s
-    summary = summarise(cfg, state, clock, agent, eval_env)
-    summary.update(compiled=compiled, compile_reason=compile_reason, precision_used=agent.precision)
-    if agent.precision != cfg.precision:
-        summary["warnings"] = [*summary.get("warnings", []), agent.precision_reason]
-    env.close()
-    eval_env.close()
-    if out is not None:
-        _write_run(out, cfg, state, agent, summary)
-    if tb is not None:
-        tb.close()
-    return summary, agent
+    results = []
+    for m in members:
+        if population is not None:  # give the agent its own tensors again, as it was when it finished
+            for t in [*m.agent.parameters(), *m.agent.buffers()]:
+                t.data = t.data.clone()
+            if m.final is not None:
+                load_into(m.agent, m.final)
+        results.append((m.result, m.agent))
+    return results
+
+
+def _guard(m: _Member, fn) -> None:
+    """Run one of a seed's steps; an exception stops that seed alone (its result is the exception)."""
+    try:
+        with _own_rng(m):
+            fn()
+    except Exception as e:  # a diverged or failing seed must not stop the others
+        m.result = e
+        for env in (m.env, m.eval_env):
+            env.close()
+        if m.tb is not None:
+            m.tb.close()
+
+
+def _checkpoint_due(m: _Member) -> bool:
+    every = m.cfg.checkpoint_every
+    return m.out is not None and bool(every) and m.state.step - m.state.last_checkpoint >= every
+
+
+def _collect_step(m: _Member, clock: _Clock) -> None:
+    cfg, state = m.cfg, m.state
+    state.step += 1
+    step = state.step
+    m.obs, reward, terminated, truncated = collect(cfg, m.env, m.agent, m.buffer, m.obs, step, state.episode + 1)
+    m.ended, m.terminated = bool(terminated or truncated), bool(terminated)
+    m.ep.add_step(reward)
+    if cfg.support == "auto" and step <= cfg.warmup_steps:
+        set_auto_support(state, m.agent, cfg, step, float(reward), m.ended)
+    if step == cfg.warmup_steps:
+        state.learn_start_s = clock.now()
+
+
+def _update_step(active: list[_Member], members: list[_Member], population) -> None:
+    """One gradient update for every seed past its warm-up: its own agent's in a population of one,
+    one vmapped update of all seeds otherwise (finished seeds' slices run on, discarded)."""
+    ready = [m for m in active if m.state.step > m.cfg.warmup_steps and len(m.buffer) >= m.cfg.batch_size]
+    if population is None:
+        for m in ready:
+            m.ep.add_update(update(m.cfg, m.agent, m.buffer, m.sampler, m.state.step))
+        return
+    if not ready:
+        return
+    for m in ready:
+        with _own_rng(m):
+            m.inputs = m.agent.update_inputs(m.buffer.sample(m.cfg.batch_size, m.sampler))
+    flags = {m.inputs[1] for m in ready}
+    if len(flags) > 1:
+        raise QbinsError("the population's seeds are out of step (their policy-delay phases differ)")
+    filler = ready[0].inputs
+    metrics = population([m.inputs if m.inputs is not None else filler for m in members])
+    for i, m in enumerate(members):
+        if m in ready:
+            m.ep.add_update({k: v[i] for k, v in metrics.items()})
+
+
+def _after_step(m: _Member, clock: _Clock, save: bool) -> None:
+    """Episode end (record, checkpoint, reset) and periodic evaluation of one seed."""
+    cfg, state, step = m.cfg, m.state, m.state.step
+    if m.ended:  # record the episode
+        ep_time = clock.now() - m.ep.start_s
+        state.train_time_s += ep_time
+        state.episode += 1
+        metrics = m.ep.metrics(ep_time, state.train_time_s)
+        _check_finite_episode(step, state.episode, metrics, m.agent)
+        m.record("train", step, state.episode, state.train_time_s, metrics)
+        m.buffer.end_episode(m.terminated)
+        state.last_return = m.ep.ret
+    if cfg.eval_every and step % cfg.eval_every == 0:
+        t0 = time.perf_counter()
+        metrics = evaluate(cfg, m.agent, m.eval_env, step)
+        clock.eval_s += time.perf_counter() - t0
+        m.record("eval", step, state.episode, state.train_time_s, metrics)
+    if m.ended:  # checkpoint before the reset (the env's RNG is then all its state)
+        if save:
+            state.last_checkpoint = step
+            _save_resume(m.out, cfg, state, clock, m.agent, m.buffer, m.env, m.sampler)
+        m.obs, _ = m.env.reset()
+        _check_finite_step(step, state.episode + 1, m.obs, 0.0)
+        m.agent.reset_noise()
+        m.ep = Episode(clock.now())
+
+
+def _finish(m: _Member, clock: _Clock, extra: dict[str, Any]) -> None:
+    """Final test, summary and run files of one seed (its test episodes count as evaluation time)."""
+    t0 = time.perf_counter()
+
+    def finish() -> None:
+        cfg, agent = m.cfg, m.agent
+        if m.ep.length:
+            m.state.train_time_s += clock.now() - m.ep.start_s
+        summary = summarise(cfg, m.state, clock, agent, m.eval_env)
+        summary.update(**extra, precision_used=agent.precision)
+        if agent.precision != cfg.precision:
+            summary["warnings"] = [*summary.get("warnings", []), agent.precision_reason]
+        m.env.close()
+        m.eval_env.close()
+        m.final = checkpoint(agent, cfg)
+        if m.out is not None:
+            _write_run(m.out, cfg, m.state, agent, summary, m.final)
+        if m.tb is not None:
+            m.tb.close()
+        m.result = summary
+
+    _guard(m, finish)
+    clock.eval_s += time.perf_counter() - t0
 
 
 def _load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
@@ -412,10 +596,10 @@ def _load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
     return saved
 
 
-def _write_run(out: Path, cfg: Config, state: LoopState, agent, summary: dict[str, Any]) -> None:
+def _write_run(out: Path, cfg: Config, state: LoopState, agent, summary: dict[str, Any], ckpt=None) -> None:
     """The run's files; summary.json last (its presence means the run finished)."""
     io.write_csv(out / "metrics.csv", pd.DataFrame(state.rows, columns=METRIC_COLUMNS))
-    io.write_torch(out / "checkpoint.pt", checkpoint(agent, cfg))
+    io.write_torch(out / "checkpoint.pt", checkpoint(agent, cfg) if ckpt is None else ckpt)
     io.write_json(out / "summary.json", summary)
     (out / RESUME_FILE).unlink(missing_ok=True)  # the run is finished: its resume state is not needed
 
@@ -502,13 +686,25 @@ def episode_stats(rows: list[dict[str, Any]]) -> dict[str, float]:
     return out
 
 
+def _own_copy(obj):
+    """Tensors cloned (a population's tensors are views of stacks: saved as they are, every seed's
+    file would hold the whole stack)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().clone()
+    if isinstance(obj, dict):
+        return {k: _own_copy(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_own_copy(v) for v in obj)
+    return obj
+
+
 def checkpoint(agent, cfg: Config) -> dict[str, Any]:
     return {
         "config": cfg.to_dict(),
         "obs_dim": agent.obs_dim,
         "act_dim": agent.act_dim,
-        "state_dict": agent.state_dict(),
-        "extra_state": agent.extra_state(),
+        "state_dict": _own_copy(agent.state_dict()),
+        "extra_state": _own_copy(agent.extra_state()),
     }
 
 

@@ -1,40 +1,56 @@
-"""Agent updates as one pure function under ``torch.compile`` (deterministic agents and SAC).
+"""Agent updates as one pure function of named tensors, compiled and/or vmapped over seeds.
 
 Module-level compilation gains nothing here: ``zero_grad``, ``backward`` and ``optimizer.step``
 break the graph. So the whole update — targets, gradients (``torch.func.grad``), Adam, the
-actor's gradient through a frozen critic, Polyak averaging — is one function compiled with
-``fullgraph=True``. It reads and writes the same tensors as the eager path: module parameters
-and ``torch.optim.Adam``'s own state (``exp_avg``, ``exp_avg_sq``, ``step``), so checkpoints and
-the eager update stay interchangeable. Random draws are made outside and passed in, so both
-paths consume the RNG alike. Adam is written out exactly as PyTorch's:
-p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps).
+actor's gradient through a frozen critic, Polyak averaging — is one function of a dict of
+tensors ``T`` (every parameter and buffer of the agent by its ``named_parameters`` name, and
+each parameter's Adam state under ``"<optimizer>/<name>/<field>"``), which it updates in place.
+
+- One agent (``CompiledUpdate``, ``CompiledSACUpdate``): ``T`` holds the agent's own tensors
+  and ``torch.optim.Adam``'s own state (``exp_avg``, ``exp_avg_sq``, ``step``), so checkpoints
+  and the eager ``torch.optim`` update stay interchangeable.
+- A population of S agents (``PopulationUpdate``): every tensor of ``T`` is stacked along a new
+  leading seed axis, (S, ...); each agent's parameters, buffers and Adam state become views of
+  its slice (so acting, evaluation and checkpoints work on each agent as before), and the update
+  is ``torch.func.vmap`` of the same function: the seed axis joins the ensemble axis, one matmul
+  per layer for every seed and member. Random draws are made outside, per seed, and passed in.
+
+Adam is written out exactly as PyTorch's: p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps).
 """
 
 from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable, Sequence
+from functools import partial
 
 import torch
 from torch import Tensor, nn
-from torch.func import functional_call, grad
+from torch.func import functional_call, grad, vmap
 
 from qbins.buffer import Batch
-from qbins.functional.polyak import polyak_update
+from qbins.errors import QbinsError
+
+ADAM_FIELDS = ("exp_avg", "exp_avg_sq", "step")
 
 
 class _Method(nn.Module):
-    """Call ``module.<name>`` through ``functional_call`` (which only ever calls ``forward``)."""
+    """Call ``module.<path>`` (e.g. ``critic.loss``) through ``functional_call``, which only calls ``forward``."""
 
-    def __init__(self, module: nn.Module, name: str):
+    def __init__(self, module: nn.Module, path: str):
         super().__init__()
-        self.m, self.name = module, name
+        self.m, self.path = module, path
 
     def forward(self, *args):
-        return getattr(self.m, self.name)(*args)
+        fn = self.m
+        for part in self.path.split("."):
+            fn = getattr(fn, part)
+        return fn(*args)
 
 
-def _adam_state(opt: torch.optim.Optimizer, params: list[Tensor]) -> list[tuple[Tensor, Tensor, Tensor]]:
+def _adam_state(opt: torch.optim.Optimizer, params: Sequence[Tensor]) -> None:
+    """Create ``torch.optim.Adam``'s state for parameters that have not been stepped yet."""
     for p in params:
         if not opt.state[p]:
             opt.state[p] = {
@@ -42,84 +58,191 @@ def _adam_state(opt: torch.optim.Optimizer, params: list[Tensor]) -> list[tuple[
                 "exp_avg": torch.zeros_like(p),
                 "exp_avg_sq": torch.zeros_like(p),
             }
-    return [(opt.state[p]["exp_avg"], opt.state[p]["exp_avg_sq"], opt.state[p]["step"]) for p in params]
 
 
-def _adam(params, grads, state, opt: torch.optim.Optimizer) -> None:
-    lr, (b1, b2), eps = opt.defaults["lr"], opt.defaults["betas"], opt.defaults["eps"]
-    for p, g, (m, v, step) in zip(params, grads, state):
-        step.add_(1.0)
-        m.lerp_(g, 1.0 - b1)
-        v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
-        bc1 = 1.0 - b1**step
-        bc2 = 1.0 - b2**step
-        p.sub_(lr / bc1 * m / (v.sqrt() / bc2.sqrt() + eps))
+class Layout:
+    """Names of an agent's tensors: module tensors (for ``functional_call``), each optimizer's
+    parameters, and the Adam state keys; the same for every agent built from one config."""
+
+    def __init__(self, agent: nn.Module, optimizers: Sequence[str], batched: bool = False):
+        self.agent, self.batched = agent, batched  # batched: T has a leading seed axis, under vmap
+        params = dict(agent.named_parameters())
+        self.module_names = [*params, *dict(agent.named_buffers())]
+        by_id = {id(p): n for n, p in params.items()}
+        self.opt_params: dict[str, list[str]] = {}
+        self.hyper: dict[str, tuple[float, float, float]] = {}
+        for attr in optimizers:
+            opt = getattr(agent, attr)
+            self.opt_params[attr] = [by_id[id(p)] for g in opt.param_groups for p in g["params"]]
+            self.hyper[attr] = (opt.defaults["lr"], *opt.defaults["betas"], opt.defaults["eps"])
+        # made here, not while tracing (dynamo refuses modules created inside the compiled function)
+        paths = ("_target", "critic.loss", "critic.q_value", "actor", "actor.sample")
+        self.methods = {p: _Method(agent, p) for p in paths}
+
+    def tensors(self, agent: nn.Module) -> dict[str, Tensor]:
+        """``agent``'s tensors by name (live: in-place writes reach the agent and its optimizers)."""
+        out = {**dict(agent.named_parameters()), **dict(agent.named_buffers())}
+        for attr, names in self.opt_params.items():
+            opt = getattr(agent, attr)
+            _adam_state(opt, [out[n] for n in names])
+            for n in names:
+                for f in ADAM_FIELDS:
+                    out[f"{attr}/{n}/{f}"] = opt.state[out[n]][f]
+        return out
+
+    # --- functional pieces of an update, on one agent's T (batched under vmap) -------------------
+    def call(self, T: dict[str, Tensor], path: str, *args):
+        """``agent.<path>(*args)`` computed with the tensors of ``T``."""
+        return functional_call(self.methods[path], {f"m.{n}": T[n] for n in self.module_names}, args)
+
+    def objective(self, path: str, wrt: dict[str, Tensor], T: dict[str, Tensor], *args):
+        """``agent.<path>(*args)`` as a function of the parameters ``wrt`` (the rest frozen), for ``grad``."""
+        frozen = {n: T[n].detach() for n in self.module_names}
+        return self.call({**frozen, **wrt}, path, *args)
+
+    def params(self, T: dict[str, Tensor], attr: str) -> dict[str, Tensor]:
+        return {n: T[n] for n in self.opt_params[attr]}
+
+    def adam(self, T: dict[str, Tensor], attr: str, grads: dict[str, Tensor]) -> None:
+        lr, b1, b2, eps = self.hyper[attr]
+        for n in self.opt_params[attr]:
+            p, g = T[n], grads[n]
+            m, v, step = (T[f"{attr}/{n}/{f}"] for f in ADAM_FIELDS)
+            step.add_(1.0)
+            if self.batched:  # in-place lerp_ / addcmul_ have no vmap batching rule (a slow per-seed fallback)
+                m.copy_(torch.lerp(m, g, 1.0 - b1))
+                v.copy_(torch.addcmul(v * b2, g, g, value=1.0 - b2))
+            else:
+                m.lerp_(g, 1.0 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+            bc1 = 1.0 - b1**step
+            bc2 = 1.0 - b2**step
+            p.sub_(lr / bc1 * m / (v.sqrt() / bc2.sqrt() + eps))
+
+    def polyak(self, T: dict[str, Tensor], online: str, tau: float) -> None:
+        """theta_target <- (1 - tau) theta_target + tau theta_online, for ``<online>_target``."""
+        prefix = f"{online}."
+        for n in self.module_names:
+            if n.startswith(prefix) and n in self.opt_params.get(f"{online}_opt", ()):
+                t = T[f"{online}_target.{n[len(prefix) :]}"]
+                t.copy_(torch.lerp(t, T[n], tau)) if self.batched else t.lerp_(T[n], tau)
 
 
-class _Net:
-    """A module's parameters as a name -> tensor dict (prefixed for a ``_Method`` wrapper), plus Adam state."""
+def deterministic_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, rtg, noise, do_actor: bool):
+    """One update of a ``DeterministicAgent`` (ce, kl, td3, ctd4) on ``T``, in place; returns its metrics."""
+    with torch.no_grad():
+        target = L.call(T, "_target", Batch(obs, act, reward, next_obs, terminated, rtg), noise)
 
-    def __init__(self, module: nn.Module, opt: torch.optim.Optimizer, prefix: str = "m."):
-        self.opt, self.prefix = opt, prefix
-        self.names = [n for n, _ in module.named_parameters()]
-        self.params = [p for _, p in module.named_parameters()]
-        self.buffers = {f"{prefix}{k}": v for k, v in module.named_buffers()}
-        self.state = _adam_state(opt, self.params)
+    def critic_objective(wrt):
+        loss, metrics = L.objective("critic.loss", wrt, T, obs, act, target)
+        return loss, (loss.detach(), metrics)
 
-    def live(self) -> dict[str, Tensor]:
-        return dict(zip(self.names, self.params))
+    grads, (loss, metrics) = grad(critic_objective, has_aux=True)(L.params(T, "critic_opt"))
+    with torch.no_grad():
+        L.adam(T, "critic_opt", grads)
+    metrics = {**metrics, "critic_loss": loss}
+    if do_actor:
 
-    def frozen(self) -> dict[str, Tensor]:
-        """Detached parameters and buffers, keyed for a ``_Method`` call: no gradient reaches them."""
-        return {**{f"{self.prefix}{n}": p.detach() for n, p in zip(self.names, self.params)}, **self.buffers}
+        def actor_objective(wrt):
+            loss = -L.objective("critic.q_value", {}, T, obs, L.objective("actor", wrt, T, obs)).mean()
+            return loss, loss.detach()
 
-    def keyed(self, params: dict[str, Tensor]) -> dict[str, Tensor]:
-        return {**{f"{self.prefix}{k}": v for k, v in params.items()}, **self.buffers}
+        agrads, actor_loss = grad(actor_objective, has_aux=True)(L.params(T, "actor_opt"))
+        with torch.no_grad():
+            L.adam(T, "actor_opt", agrads)
+            L.polyak(T, "critic", tau)
+            L.polyak(T, "actor", tau)
+        metrics["actor_loss"] = actor_loss
+    return metrics
 
-    def step(self, grads: dict[str, Tensor]) -> None:
-        _adam(self.params, [grads[n] for n in self.names], self.state, self.opt)
+
+def sac_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, rtg, eps_pi, eps_next, do_actor=True):
+    """One update of a ``SACAgent`` on ``T``, in SB3's order: temperature, critics, actor, Polyak."""
+    a = L.agent
+    with torch.no_grad():
+        log_prob = L.call(T, "actor.sample", obs, eps_pi)[1]
+        log_alpha = T["log_alpha"]
+        alpha_grad = -(log_prob + a.target_entropy).mean()  # d/d log_alpha of the temperature loss
+        alpha_loss = -(log_alpha * (log_prob + a.target_entropy)).mean()
+        L.adam(T, "alpha_opt", {"log_alpha": alpha_grad})
+        alpha = log_alpha.exp()
+        target = L.call(T, "_target", Batch(obs, act, reward, next_obs, terminated, rtg), alpha, eps_next)
+
+    def critic_objective(wrt):
+        loss, metrics = L.objective("critic.loss", wrt, T, obs, act, target)
+        return loss, (loss.detach(), metrics)
+
+    def actor_objective(wrt):
+        act_pi, lp = L.objective("actor.sample", wrt, T, obs, eps_pi)
+        loss = (alpha * lp - L.objective("critic.q_value", {}, T, obs, act_pi)).mean()
+        return loss, loss.detach()
+
+    grads, (loss, metrics) = grad(critic_objective, has_aux=True)(L.params(T, "critic_opt"))
+    with torch.no_grad():
+        L.adam(T, "critic_opt", grads)
+    agrads, actor_loss = grad(actor_objective, has_aux=True)(L.params(T, "actor_opt"))
+    with torch.no_grad():
+        L.adam(T, "actor_opt", agrads)
+        L.polyak(T, "critic", tau)
+    return {
+        **metrics,
+        "critic_loss": loss,
+        "actor_loss": actor_loss,
+        "alpha": alpha,
+        "alpha_loss": alpha_loss,
+        "entropy": -log_prob.mean(),
+    }
+
+
+def _allow_many_graphs() -> None:
+    # Dynamo caches per code object, guarding on the closure: every new agent in a process adds
+    # entries, and past the default limit (8) it silently falls back to eager. Studies and
+    # benchmarks build many agents per process, so allow more.
+    cfg = torch._dynamo.config
+    cfg.cache_size_limit = max(cfg.cache_size_limit, 512)
+    cfg.accumulated_cache_size_limit = max(cfg.accumulated_cache_size_limit, 4096)
 
 
 class _Compiled:
-    """Holds the compiled function; compile time is measured apart; falls back when no compiler works."""
+    """The update of one agent or a population: ``T``, the step function per static flag, compile
+    time measured apart; falls back to the uncompiled function when no compiler works."""
 
-    def __init__(self, agent, compile: bool):
-        self.agent = agent
-        self.critic = _Net(agent.critic, agent.critic_opt)
-        self._loss, self._q = _Method(agent.critic, "loss"), _Method(agent.critic, "q_value")
+    def __init__(self, agent, step: Callable, optimizers: Sequence[str], compile: bool, T=None, batched=False):
+        self.agent, self.compile = agent, compile
+        self.layout = Layout(agent, optimizers, batched)
+        self.T = self.layout.tensors(agent) if T is None else T
+        self._step = partial(step, self.layout, agent.cfg.tau)
+        self.batched = batched
         if compile:
-            # Dynamo caches per code object, guarding on ``self``: every new agent in a process adds
-            # entries, and past the default limit (8) it silently falls back to eager. Studies and
-            # benchmarks build many agents per process, so allow more.
-            cfg = torch._dynamo.config
-            cfg.cache_size_limit = max(cfg.cache_size_limit, 512)
-            cfg.accumulated_cache_size_limit = max(cfg.accumulated_cache_size_limit, 4096)
-        self.fn = torch.compile(self._step, fullgraph=True, dynamic=False) if compile else self._step
+            _allow_many_graphs()
+        if batched:  # vmap's per-op fallback warnings (e.g. prims::fma while compiling) say nothing to a user
+            torch._C._functorch._set_vmap_fallback_warning_enabled(False)
+        self.fns: dict[bool, Callable] = {}
         self.compile_time_s = 0.0
-        self._seen: set = set()
 
-    def _critic_objective(self, params, obs, act, target):
-        loss, metrics = functional_call(self._loss, self.critic.keyed(params), (obs, act, target))
-        return loss, (loss.detach(), metrics)
+    def _fn(self, flag: bool, eager: bool = False) -> Callable:
+        fn = partial(self._step, do_actor=flag)
+        if self.batched:
+            fn = vmap(fn)
+        return fn if eager or not self.compile else torch.compile(fn, fullgraph=True, dynamic=False)
 
-    def _step(self, *args):
-        raise NotImplementedError
-
-    def _call(self, key, *args) -> dict[str, Tensor]:
-        first = key not in self._seen
+    def _call(self, flag: bool, *args) -> dict[str, Tensor]:
+        first = flag not in self.fns
+        if first:
+            self.fns[flag] = self._fn(flag)
         t0 = time.perf_counter()
         try:
-            out = self.fn(*args)
+            out = self.fns[flag](self.T, *args)
         except Exception as e:  # no working compiler here: same maths, uncompiled
-            if self.fn == self._step:
+            if not self.compile:
                 raise
             warnings.warn(
                 f"torch.compile is unavailable ({type(e).__name__}: {e}); running the update eagerly", stacklevel=3
             )
-            self.fn = self._step
-            out = self.fn(*args)
+            self.compile = False
+            self.fns = {flag: self._fn(flag, eager=True)}
+            out = self.fns[flag](self.T, *args)
         if first:
-            self._seen.add(key)
             self.compile_time_s += time.perf_counter() - t0
         return out
 
@@ -128,76 +251,57 @@ class CompiledUpdate(_Compiled):
     """``update`` of a ``DeterministicAgent`` (ce, kl, td3, ctd4)."""
 
     def __init__(self, agent, compile: bool = True):
-        self.actor = _Net(agent.actor, agent.actor_opt, prefix="")
-        super().__init__(agent, compile)
-
-    def _actor_objective(self, params, frozen_critic, obs):
-        act = functional_call(self.agent.actor, params, (obs,))
-        loss = -functional_call(self._q, frozen_critic, (obs, act)).mean()
-        return loss, loss.detach()
-
-    def _step(self, obs, act, reward, next_obs, terminated, rtg, noise, do_actor: bool):
-        a = self.agent
-        with torch.no_grad():
-            target = a._target(Batch(obs, act, reward, next_obs, terminated, rtg), noise)
-        grads, (loss, metrics) = grad(self._critic_objective, has_aux=True)(self.critic.live(), obs, act, target)
-        with torch.no_grad():
-            self.critic.step(grads)
-        metrics = {**metrics, "critic_loss": loss}
-        if do_actor:
-            agrads, actor_loss = grad(self._actor_objective, has_aux=True)(self.actor.live(), self.critic.frozen(), obs)
-            with torch.no_grad():
-                self.actor.step(agrads)
-                polyak_update(a.critic, a.critic_target, a.cfg.tau)
-                polyak_update(a.actor, a.actor_target, a.cfg.tau)
-            metrics["actor_loss"] = actor_loss
-        return metrics
+        super().__init__(agent, deterministic_step, ("critic_opt", "actor_opt"), compile)
 
     def __call__(self, batch: Batch, noise: Tensor, do_actor: bool) -> dict[str, Tensor]:
-        return self._call(do_actor, *batch, noise, do_actor)
+        return self._call(do_actor, *batch, noise)
 
 
 class CompiledSACUpdate(_Compiled):
-    """``update`` of a ``SACAgent``, in SB3's order: temperature, critics, actor, Polyak."""
+    """``update`` of a ``SACAgent``."""
 
     def __init__(self, agent, compile: bool = True):
-        self.actor = _Net(agent.actor, agent.actor_opt)
-        self.alpha_state = _adam_state(agent.alpha_opt, [agent.log_alpha])
-        self._sample = _Method(agent.actor, "sample")
-        super().__init__(agent, compile)
-
-    def _actor_objective(self, params, frozen_critic, obs, eps, alpha):
-        act, log_prob = functional_call(self._sample, self.actor.keyed(params), (obs, eps))
-        loss = (alpha * log_prob - functional_call(self._q, frozen_critic, (obs, act))).mean()
-        return loss, (loss.detach(), log_prob.detach())
-
-    def _step(self, obs, act, reward, next_obs, terminated, rtg, eps_pi, eps_next):
-        a = self.agent
-        batch = Batch(obs, act, reward, next_obs, terminated, rtg)
-        with torch.no_grad():
-            log_prob = a.actor.sample(obs, eps_pi)[1]
-            alpha_grad = -(log_prob + a.target_entropy).mean()  # d/d log_alpha of the temperature loss
-            alpha_loss = -(a.log_alpha * (log_prob + a.target_entropy)).mean()
-            _adam([a.log_alpha], [alpha_grad], self.alpha_state, a.alpha_opt)
-            alpha = a.log_alpha.exp()
-            target = a._target(batch, alpha, eps_next)
-        grads, (loss, metrics) = grad(self._critic_objective, has_aux=True)(self.critic.live(), obs, act, target)
-        with torch.no_grad():
-            self.critic.step(grads)
-        agrads, (actor_loss, _) = grad(self._actor_objective, has_aux=True)(
-            self.actor.live(), self.critic.frozen(), obs, eps_pi, alpha
-        )
-        with torch.no_grad():
-            self.actor.step(agrads)
-            polyak_update(a.critic, a.critic_target, a.cfg.tau)
-        return {
-            **metrics,
-            "critic_loss": loss,
-            "actor_loss": actor_loss,
-            "alpha": alpha,
-            "alpha_loss": alpha_loss,
-            "entropy": -log_prob.mean(),
-        }
+        super().__init__(agent, sac_step, ("alpha_opt", "critic_opt", "actor_opt"), compile)
 
     def __call__(self, batch: Batch, eps_pi: Tensor, eps_next: Tensor) -> dict[str, Tensor]:
         return self._call(True, *batch, eps_pi, eps_next)
+
+
+def stack_agents(agents: Sequence[nn.Module], layout: Layout) -> dict[str, Tensor]:
+    """Stack the agents' tensors along a new seed axis, (S, ...), and make each agent's parameters,
+    buffers and Adam state views of its slice: writes to the stack reach every agent."""
+    per_agent = [layout.tensors(a) for a in agents]
+    T = {k: torch.stack([t[k].detach() for t in per_agent]) for k in per_agent[0]}
+    for i, (agent, t) in enumerate(zip(agents, per_agent)):
+        for k, v in t.items():
+            if "/" not in k:
+                v.data = T[k][i]
+        for attr, names in layout.opt_params.items():
+            opt, params = getattr(agent, attr), dict(agent.named_parameters())
+            for n in names:
+                opt.state[params[n]] = {f: T[f"{attr}/{n}/{f}"][i] for f in ADAM_FIELDS}
+    return T
+
+
+class PopulationUpdate(_Compiled):
+    """The update of S agents of one config (seeds aside) as one vmapped function over the seed axis.
+
+    ``__call__`` takes each agent's inputs (its batch and random draws, as its ``update_inputs``
+    returns them) and returns metrics with a leading seed axis, (S,)."""
+
+    def __init__(self, agents: Sequence[nn.Module], compile: bool):
+        first = agents[0]
+        for a in agents[1:]:
+            if type(a) is not type(first) or a.cfg.replace(seed=first.cfg.seed) != first.cfg:
+                raise QbinsError("a population needs agents of one config that differ only in their seed")
+        step = sac_step if hasattr(first, "log_alpha") else deterministic_step
+        opts = ("alpha_opt", "critic_opt", "actor_opt") if step is sac_step else ("critic_opt", "actor_opt")
+        layout = Layout(first, opts)
+        super().__init__(first, step, opts, compile, T=stack_agents(agents, layout), batched=True)
+        self.agents = list(agents)
+
+    def __call__(self, inputs: Sequence[tuple[tuple[Tensor, ...], bool]]) -> dict[str, Tensor]:
+        flag = inputs[0][1]
+        args = [torch.stack(xs) for xs in zip(*(i[0] for i in inputs))]  # each (S, B, ...)
+        with torch.autocast(self.agent.device.type, dtype=torch.bfloat16, enabled=self.agent.precision == "bf16"):
+            return self._call(flag, *args)

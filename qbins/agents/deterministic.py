@@ -104,10 +104,13 @@ class DeterministicAgent(Agent):
         finally:
             self.critic.requires_grad_(True)
 
-    def _update(self, batch: Batch) -> dict[str, Tensor]:
+    def update_inputs(self, batch: Batch) -> tuple[tuple[Tensor, ...], bool]:
+        """Count the update and draw its randomness: ``((*batch, noise), do_actor)``."""
         self.n_updates += 1
-        noise = self._noise(batch)
-        do_actor = self.n_updates % self.cfg.policy_delay == 0
+        return (*batch, self._noise(batch)), self.n_updates % self.cfg.policy_delay == 0
+
+    def _update(self, batch: Batch) -> dict[str, Tensor]:
+        (*_, noise), do_actor = self.update_inputs(batch)
         if self.compiled is not None:
             return self.compiled(batch, noise, do_actor)
         loss, metrics = self.critic_loss(batch, noise)

@@ -72,9 +72,13 @@ class SACAgent(Agent):
 
         self.compiled = CompiledSACUpdate(self, compile=compile)
 
-    def _update(self, batch: Batch) -> dict[str, Tensor]:
+    def update_inputs(self, batch: Batch) -> tuple[tuple[Tensor, ...], bool]:
+        """Count the update and draw its randomness: ``((*batch, eps_pi, eps_next), True)``."""
         self.n_updates += 1
-        eps_pi, eps_next = torch.randn_like(batch.act), torch.randn_like(batch.act)
+        return (*batch, torch.randn_like(batch.act), torch.randn_like(batch.act)), True
+
+    def _update(self, batch: Batch) -> dict[str, Tensor]:
+        (*_, eps_pi, eps_next), _ = self.update_inputs(batch)
         if self.compiled is not None:
             return self.compiled(batch, eps_pi, eps_next)
         act, log_prob = self.actor.sample(batch.obs, eps_pi)

@@ -99,40 +99,90 @@ def _failure(e: BaseException) -> str:
     return "diverged" if isinstance(e, DivergedError) else "error"
 
 
+def _error(e: BaseException, tb: str | None = None) -> dict[str, Any]:
+    return {
+        "status": "failed",
+        "failure": _failure(e),
+        "error": f"{type(e).__name__}: {e}",
+        "traceback": tb if tb is not None else "".join(traceback.format_exception(e)),
+    }
+
+
+def _record_failure(path: Path, err: dict[str, Any]) -> dict[str, Any]:
+    try:
+        io.write_json(path / "error.json", err)
+    except OSError:  # e.g. a full disk: the parent records it in results.csv
+        pass
+    return err
+
+
 def run_one(spec: RunSpec, out: str) -> dict[str, Any]:
     """Train one run of the grid into its directory; never raises (errors are recorded)."""
-    from qbins.loop import RESUME_FILE, train
+    return run_population([spec], out)[0]
 
-    path = spec.path(out)
-    try:
-        cfg = effective_config(spec)
-        if is_done(path) and config_difference(_stored_config(path) or {}, cfg) is None:
-            return {"status": "ok", **json.loads((path / "summary.json").read_text())}
-        stored = _stored_config(path)
-        if (path / RESUME_FILE).is_file() and stored is not None and config_difference(stored, cfg) is None:
-            (path / "error.json").unlink(missing_ok=True)
-            try:
-                summary, _ = train(cfg, path, progress=False, resume=True)
-                return {"status": "ok", "resumed": True, **summary}
-            except QbinsError as e:  # an unreadable checkpoint: start again
-                if "cannot load" not in str(e) and "cannot resume" not in str(e):
-                    raise
-        if path.exists():
-            shutil.rmtree(path)  # leftover of a killed or failed run: restart from scratch
-        summary, _ = train(cfg, path, progress=False)
-        return {"status": "ok", **summary}
-    except Exception as e:  # one failing run must not stop the others
-        err = {
-            "status": "failed",
-            "failure": _failure(e),
-            "error": f"{type(e).__name__}: {e}",
-            "traceback": traceback.format_exc(),
-        }
+
+def run_population(specs: list[RunSpec], out: str) -> list[dict[str, Any]]:
+    """Train the unfinished runs of ``specs`` (seeds of one (task, label)) as one population
+    (``qbins.loop.train_population``); never raises (errors are recorded per run).
+
+    They resume from their ``resume.pt`` when every unfinished run has one, written with the
+    grid's settings at the same step; otherwise they start again from scratch."""
+    from qbins.loop import RESUME_FILE, train_population
+
+    results: list[dict[str, Any] | None] = [None] * len(specs)
+    todo: list[tuple[int, RunSpec, Any, Path]] = []
+    for i, spec in enumerate(specs):
+        path = spec.path(out)
         try:
-            io.write_json(path / "error.json", err)
-        except OSError:  # e.g. a full disk: the parent records it in results.csv
-            pass
-        return err
+            cfg = effective_config(spec)
+            if is_done(path) and config_difference(_stored_config(path) or {}, cfg) is None:
+                results[i] = {"status": "ok", **json.loads((path / "summary.json").read_text())}
+            else:
+                todo.append((i, spec, cfg, path))
+        except Exception as e:  # e.g. a bad override: this run fails, the others go on
+            results[i] = _record_failure(path, _error(e))
+    if todo:
+        cfgs, paths = [t[2] for t in todo], [t[3] for t in todo]
+        outcome, resumed = None, False
+        try:
+            resumable = all(
+                (p / RESUME_FILE).is_file() and config_difference(_stored_config(p) or {}, c) is None
+                for c, p in zip(cfgs, paths)
+            )
+            if resumable:
+                for p in paths:
+                    (p / "error.json").unlink(missing_ok=True)
+                try:
+                    outcome, resumed = train_population(cfgs, paths, progress=False, resume=True), True
+                except QbinsError as e:  # an unreadable checkpoint, or checkpoints at different steps
+                    if "cannot load" not in str(e) and "cannot resume" not in str(e):
+                        raise
+            if outcome is None:
+                for p in paths:
+                    if p.exists():
+                        shutil.rmtree(p)  # leftover of a killed or failed run: restart from scratch
+                outcome = train_population(cfgs, paths, progress=False)
+        except Exception as e:  # the whole population failed (e.g. its update): every run records it
+            tb = traceback.format_exc()
+            for i, _spec, _cfg, path in todo:
+                results[i] = _record_failure(path, _error(e, tb))
+            return [r for r in results if r is not None]
+        for (i, _spec, _cfg, path), (result, _agent) in zip(todo, outcome):
+            if isinstance(result, BaseException):
+                results[i] = _record_failure(path, _error(result))
+            else:
+                results[i] = {"status": "ok", **({"resumed": True} if resumed else {}), **result}
+    return [r for r in results if r is not None]
+
+
+def group_populations(specs: list[RunSpec], population: int) -> list[list[RunSpec]]:
+    """Split the runs into populations of at most ``population`` seeds of one (task, label, settings)."""
+    if population < 1:
+        raise QbinsError(f"--population {population} is invalid: must be a positive integer")
+    groups: dict[tuple, list[RunSpec]] = {}
+    for spec in specs:
+        groups.setdefault((spec.env, spec.label, spec.agent, spec.overrides), []).append(spec)
+    return [g[k : k + population] for g in groups.values() for k in range(0, len(g), population)]
 
 
 def _die_with_parent(parent: int) -> None:
@@ -155,9 +205,9 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _worker(spec: RunSpec, out: str, conn, parent: int) -> None:
+def _worker(specs: list[RunSpec], out: str, conn, parent: int) -> None:
     _die_with_parent(parent)
-    conn.send(run_one(spec, out))
+    conn.send(run_population(specs, out))
     conn.close()
 
 
@@ -272,49 +322,54 @@ def _write_study_json(out: Path, specs: list[RunSpec], executor: str) -> None:
     io.write_json(out / "study.json", {"runs": list(runs.values()), "executor": executor})
 
 
-def _local(todo: list[RunSpec], out: Path, workers: int):
-    """Yield (spec, result, running) with at most ``workers`` runs in flight, one spawned process per
-    run: a worker that dies takes only its own run with it."""
+def _local(todo: list[list[RunSpec]], out: Path, workers: int):
+    """Yield (spec, result, running) with at most ``workers`` populations in flight, one spawned
+    process per population (one run, by default): a worker that dies takes only its own runs."""
     ctx = mp.get_context("spawn")
-    queue, running = list(todo), {}  # sentinel -> (process, connection, spec)
+    queue, running = list(todo), {}  # sentinel -> (process, connection, specs)
 
     def start() -> None:
         while queue and len(running) < workers:
-            spec = queue.pop(0)
+            specs = queue.pop(0)
             recv, send = ctx.Pipe(duplex=False)
-            proc = ctx.Process(target=_worker, args=(spec, str(out), send, os.getpid()), daemon=True)
+            proc = ctx.Process(target=_worker, args=(specs, str(out), send, os.getpid()), daemon=True)
             proc.start()
             send.close()
-            running[proc.sentinel] = (proc, recv, spec)
+            running[proc.sentinel] = (proc, recv, specs)
+
+    def in_flight() -> list[RunSpec]:
+        return [s for r in running.values() for s in r[2]]
 
     try:
         start()
-        yield None, None, [r[2] for r in running.values()]
+        yield None, None, in_flight()
         while running:
             ready = mp_wait([*running, *(r[1] for r in running.values())])
             finished = []
-            for sentinel, (proc, recv, spec) in list(running.items()):
+            for sentinel, (proc, recv, specs) in list(running.items()):
                 if sentinel not in ready and recv not in ready:
                     continue
                 try:
-                    result = recv.recv() if recv.poll() else None
+                    results = recv.recv() if recv.poll() else None
                 except (EOFError, OSError):
-                    result = None
+                    results = None
                 proc.join()
                 recv.close()
                 del running[sentinel]
-                finished.append((spec, result if result is not None else _killed(spec, out, proc.exitcode)))
+                if results is None:
+                    results = [_killed(spec, out, proc.exitcode) for spec in specs]
+                finished += list(zip(specs, results))
             start()  # top up first, so the display shows what runs now
             for spec, result in finished:
-                yield spec, result, [r[2] for r in running.values()]
+                yield spec, result, in_flight()
     finally:
         for proc, _recv, _ in running.values():  # interrupted: no run outlives its study
             proc.kill()
             proc.join()
 
 
-def _ray(todo: list[RunSpec], out: Path, workers: int, address: str | None):
-    """One Ray task per run, on the cluster at ``address`` or a local Ray instance."""
+def _ray(todo: list[list[RunSpec]], out: Path, workers: int, address: str | None):
+    """One Ray task per population (one run, by default), on the cluster at ``address`` or a local Ray instance."""
     try:
         import ray
     except ImportError:
@@ -323,13 +378,16 @@ def _ray(todo: list[RunSpec], out: Path, workers: int, address: str | None):
     if started:
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, log_to_driver=False)
     try:
-        task = ray.remote(num_cpus=1)(run_one)
-        pending = {task.remote(spec, str(out)): spec for spec in todo}
-        yield None, None, list(pending.values())
+        task = ray.remote(num_cpus=1)(run_population)
+        pending = {task.remote(specs, str(out)): specs for specs in todo}
+        yield None, None, [s for g in pending.values() for s in g]
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
-            spec = pending.pop(ready[0])
-            yield spec, ray.get(ready[0]), list(pending.values())
+            specs = pending.pop(ready[0])
+            results = ray.get(ready[0])
+            for i, (spec, result) in enumerate(zip(specs, results)):
+                last = i == len(specs) - 1
+                yield spec, result, [s for g in pending.values() for s in g] + ([] if last else specs[i + 1 :])
     finally:
         if started:
             ray.shutdown()
@@ -392,13 +450,17 @@ def run_study(
     address: str | None = None,
     progress: bool | None = None,
     rerun_changed: bool = False,
+    population: int = 1,
 ) -> StudyResult:
     """Run every spec not yet finished; write ``out/study.json`` and ``out/results.csv``.
 
-    Finished runs made with other settings are refused (QbinsError) unless ``rerun_changed``."""
+    ``population`` > 1 trains up to that many seeds of one (task, label) in one process
+    (``qbins.loop.train_population``; one worker or Ray task per population). Finished runs made
+    with other settings are refused (QbinsError) unless ``rerun_changed``."""
     if executor not in EXECUTORS:
         raise QbinsError(f"unknown executor {executor!r}: allowed {', '.join(EXECUTORS)}")
     workers = workers or mp.cpu_count()
+    group_populations([], population)  # checks the size
     if workers < 1:
         raise QbinsError(f"--workers {workers} is invalid: must be a positive integer")
     out = Path(out)
@@ -409,10 +471,10 @@ def run_study(
     with study_lock(out):
         for spec in changed:
             shutil.rmtree(spec.path(out))
-        return _run_locked(specs, out, executor, workers, address, progress)
+        return _run_locked(specs, out, executor, workers, address, progress, population)
 
 
-def _run_locked(specs, out: Path, executor: str, workers: int, address, progress) -> StudyResult:
+def _run_locked(specs, out: Path, executor: str, workers: int, address, progress, population=1) -> StudyResult:
     _write_study_json(out, specs, executor)
     previous = _previous_index(out, specs)
     rows: dict[str, dict[str, Any]] = {}
@@ -424,7 +486,8 @@ def _run_locked(specs, out: Path, executor: str, workers: int, address, progress
             todo.append(spec)
     _write_index(out, rows, specs, previous)
     display = _Display(len(specs), len(specs) - len(todo), progress)
-    stream = _local(todo, out, workers) if executor == "local" else _ray(todo, out, workers, address)
+    tasks = group_populations(todo, population)
+    stream = _local(tasks, out, workers) if executor == "local" else _ray(tasks, out, workers, address)
     try:
         for spec, result, running in stream if todo else ():
             if spec is not None:

@@ -1,0 +1,170 @@
+"""Population training: S seeds of one config in one process (``qbins.loop.train_population``).
+
+Properties: a population of one is the single run, bit for bit; seed k's results do not depend
+on which seeds share its population; resume works per population; a failing seed stops alone;
+the study writes a population's runs exactly as single runs.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+import torch
+
+import qbins
+import tests.faulty_envs  # noqa: F401  (registers the faulty envs)
+from qbins.agents import build_agent
+from qbins.agents.compiled import PopulationUpdate
+from qbins.errors import QbinsError
+from qbins.loop import DivergedError, train, train_population
+from qbins.study import expand, run_study
+from tests.test_agents import batch
+
+TINY = dict(
+    steps=600,
+    warmup_steps=200,
+    hidden=(32, 32),
+    batch_size=32,
+    eval_every=300,
+    eval_episodes=1,
+    test_episodes=2,
+    q_episodes=1,
+    threads=1,
+    compile=False,
+)
+
+
+def cfg(agent="ce", seed=1, env="Pendulum-v1", **kw):
+    return qbins.make_config(agent, env, seed=seed, **{**TINY, **kw})
+
+
+def rows(path):
+    """metrics.csv without its wall-clock columns and time metrics (timings differ run to run)."""
+    d = pd.read_csv(path / "metrics.csv").drop(columns="wall_time_s")
+    return d[~d.metric.str.endswith("time_s")].reset_index(drop=True)
+
+
+def params(path):
+    return torch.load(path / "checkpoint.pt", weights_only=True)["state_dict"]
+
+
+def assert_same_run(a, b):
+    pd.testing.assert_frame_equal(rows(a), rows(b))
+    pa, pb = params(a), params(b)
+    assert pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
+def test_population_of_one_is_the_single_run(tmp_path):
+    summary, _ = train(cfg(), tmp_path / "single", progress=False)
+    [(pop_summary, _)] = train_population([cfg()], [tmp_path / "pop"], progress=False)
+    assert_same_run(tmp_path / "single", tmp_path / "pop")
+    assert set(summary) == set(pop_summary) and pop_summary["population_size"] == 1
+    same = ("eval_return_mean", "q_mae", "update_steps", "total_steps", "episodes")
+    assert all(summary[k] == pop_summary[k] for k in same)
+
+
+@pytest.mark.parametrize("agent", ["ce", "td3", "sac"])
+def test_seed_results_do_not_depend_on_the_other_seeds(tmp_path, agent):
+    """Seed 1 beside seed 2 (first) and beside seed 3 (second): the same run, bit for bit."""
+    a = train_population([cfg(agent, 1), cfg(agent, 2)], [tmp_path / "a1", tmp_path / "a2"], progress=False)
+    b = train_population([cfg(agent, 3), cfg(agent, 1)], [tmp_path / "b3", tmp_path / "b1"], progress=False)
+    assert_same_run(tmp_path / "a1", tmp_path / "b1")
+    assert a[0][0]["eval_return_mean"] == b[1][0]["eval_return_mean"]
+    assert a[1][0]["eval_return_mean"] != a[0][0]["eval_return_mean"]  # and the seeds do differ
+    assert a[0][0]["population_size"] == 2 and a[0][0]["update_steps"] == 400
+
+
+def test_population_run_directory_is_a_single_runs(tmp_path):
+    train(cfg(seed=2), tmp_path / "single", progress=False)
+    train_population([cfg(seed=1), cfg(seed=2)], [tmp_path / "p1", tmp_path / "p2"], progress=False)
+    files = {p.name for p in (tmp_path / "single").iterdir()}
+    assert {p.name for p in (tmp_path / "p2").iterdir()} == files
+    single = json.loads((tmp_path / "single" / "summary.json").read_text())
+    pop = json.loads((tmp_path / "p2" / "summary.json").read_text())
+    assert set(single) == set(pop)
+    # a seed's checkpoint holds its own tensors, not the whole population's stack
+    size = (tmp_path / "p2" / "checkpoint.pt").stat().st_size
+    assert size < 1.2 * (tmp_path / "single" / "checkpoint.pt").stat().st_size
+    run = qbins.load(tmp_path / "p2")
+    assert run.evaluate(episodes=2, seed=1_000_002).shape == (2,)
+
+
+def test_one_population_update_matches_each_agents_own():
+    """The vmapped update of 3 agents equals each agent's own functional update on its own inputs
+    (up to the rounding of differently shaped matmul kernels)."""
+    c = cfg()
+    agents, singles = [], []
+    for seed in (1, 2, 3):
+        torch.manual_seed(seed)
+        agents.append(build_agent(c.replace(seed=seed), 3, 1))
+        twin = build_agent(c.replace(seed=seed), 3, 1)
+        twin.load_state_dict(agents[-1].state_dict())
+        twin.enable_compile(compile=False)
+        singles.append(twin)
+    pop = PopulationUpdate(agents, compile=False)
+    for i in range(3):
+        inputs = [a.update_inputs(batch(seed=10 * k + i)) for k, a in enumerate(agents)]
+        metrics = pop(inputs)
+        for k, s in enumerate(singles):
+            own = s.update(batch(seed=10 * k + i))
+            assert torch.allclose(metrics["critic_loss"][k], own["critic_loss"], rtol=1e-5)
+    for a, s in zip(agents, singles):
+        for (name, p), q in zip(a.named_parameters(), s.parameters()):
+            assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), name
+        assert a.n_updates == 3
+
+
+def test_population_resumes_bit_identical(tmp_path, monkeypatch):
+    """Interrupted after its step-400 checkpoint, the population resumes and ends as if never stopped."""
+    import qbins.loop as loop
+
+    cfgs = [cfg(seed=1, checkpoint_every=200), cfg(seed=2, checkpoint_every=200)]
+    train_population(cfgs, [tmp_path / "u1", tmp_path / "u2"], progress=False)
+    real = loop._update_step
+
+    def interrupt(active, members, population):
+        if active[0].state.step == 450:
+            raise KeyboardInterrupt
+        real(active, members, population)
+
+    monkeypatch.setattr(loop, "_update_step", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train_population(cfgs, [tmp_path / "r1", tmp_path / "r2"], progress=False)
+    assert (tmp_path / "r1" / "resume.pt").is_file() and not (tmp_path / "r1" / "summary.json").exists()
+    monkeypatch.setattr(loop, "_update_step", real)
+    train_population(cfgs, [tmp_path / "r1", tmp_path / "r2"], progress=False, resume=True)
+    assert_same_run(tmp_path / "u1", tmp_path / "r1")
+    assert_same_run(tmp_path / "u2", tmp_path / "r2")
+
+
+def test_a_diverging_seed_stops_alone(tmp_path):
+    env = "tests.faulty_envs:NaNRewardPendulum-v0"  # seed 2's training env returns NaN from step 150
+    out = train_population([cfg(seed=1, env=env), cfg(seed=2, env=env)], [tmp_path / "s1", tmp_path / "s2"])
+    assert isinstance(out[1][0], DivergedError) and "non-finite reward" in str(out[1][0])
+    assert isinstance(out[0][0], dict) and (tmp_path / "s1" / "summary.json").is_file()
+    assert not (tmp_path / "s2" / "summary.json").exists()
+
+
+def test_population_configs_must_differ_only_in_seed(tmp_path):
+    with pytest.raises(QbinsError, match="differ only in seed: critic_lr"):
+        train_population([cfg(seed=1), cfg(seed=2, critic_lr=1e-3)])
+    with pytest.raises(QbinsError, match="seeds must differ"):
+        train_population([cfg(seed=1), cfg(seed=1)])
+
+
+def test_study_with_populations_writes_and_resumes_runs(tmp_path):
+    sets = {k: v for k, v in TINY.items() if k != "threads"}
+    specs = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1, 2, 3), sets=sets)
+    res = run_study(specs, tmp_path / "st", workers=1, population=2, progress=False)
+    assert not res.failed and len(res.rows) == 3
+    table = pd.read_csv(tmp_path / "st" / "results.csv")
+    assert sorted(table.seed) == [1, 2, 3] and set(table.population_size) == {1, 2}
+    again = run_study(specs, tmp_path / "st", workers=1, population=2, progress=False)  # all finished: skipped
+    assert [r["status"] for r in again.rows] == ["ok"] * 3
+
+
+def test_bad_population_size_is_one_line(tmp_path):
+    with pytest.raises(QbinsError, match="--population 0 is invalid"):
+        run_study(expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1,)), tmp_path, population=0)
