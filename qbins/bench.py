@@ -40,8 +40,11 @@ def _filled_agent(agent_name: str, batch: int, **overrides):
     return agent, buf
 
 
-def update_rate(agent_name: str, updates: int, batch: int = 256, **overrides) -> float:
+def update_rate(agent_name: str, updates: int, batch: int = 256, population: int = 1, **overrides) -> float:
+    """Updates per second on a filled buffer; for a population, seed-updates per second (S per call)."""
     overrides.setdefault("compile", default_compile(agent_name, **overrides))
+    if population > 1:
+        return _population_update_rate(agent_name, updates, batch, population, **overrides)
     agent, buf = _filled_agent(agent_name, batch, **overrides)
     batch = agent.cfg.batch_size  # a variant may set its own
     g = torch.Generator().manual_seed(0)
@@ -53,11 +56,34 @@ def update_rate(agent_name: str, updates: int, batch: int = 256, **overrides) ->
     return updates / (time.perf_counter() - t0)
 
 
+def _population_update_rate(agent_name: str, updates: int, batch: int, population: int, **overrides) -> float:
+    from qbins.agents.compiled import PopulationUpdate
+
+    compile = overrides.pop("compile")
+    pairs = [_filled_agent(agent_name, batch, **overrides, compile=False, seed=s) for s in range(1, population + 1)]
+    agents = [a for a, _ in pairs]
+    pop = PopulationUpdate(agents, compile=compile)
+    batch = agents[0].cfg.batch_size
+    g = torch.Generator().manual_seed(0)
+
+    def step():
+        return pop([a.update_inputs(b.sample(batch, g)) for a, b in pairs])
+
+    for _ in range(20):
+        step()
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        metrics = step()
+    float(metrics["critic_loss"].sum())  # wait for the last update
+    return updates * population / (time.perf_counter() - t0)
+
+
 def update_flops(agent_name: str, batch: int = 256, **overrides) -> float:
     """FLOPs of one update (averaged over ``policy_delay`` updates), counted by torch."""
     from torch.utils.flop_counter import FlopCounterMode
 
     overrides.pop("compile", None)  # count the eager update's FLOPs (the compiled one does the same maths)
+    overrides.pop("population", None)  # per seed: a population does S times one seed's maths
     agent, buf = _filled_agent(agent_name, batch, **overrides)
     batch = agent.cfg.batch_size  # a variant may set its own
     delay = agent.cfg.policy_delay
@@ -68,7 +94,8 @@ def update_flops(agent_name: str, batch: int = 256, **overrides) -> float:
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
-    """'ce+compile+bf16+loss=hellinger' -> ('ce', {'compile': True, 'precision': 'bf16', 'loss': 'hellinger'})."""
+    """'ce+compile+bf16+loss=hellinger' -> ('ce', {'compile': True, 'precision': 'bf16', 'loss': 'hellinger'});
+    ``+popS`` runs S seeds as one population (``{'population': S}``)."""
     from qbins.agents import get_agent_spec
     from qbins.config import parse_value
     from qbins.errors import QbinsError
@@ -83,8 +110,12 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
             out[key] = parse_value(key, value)
         elif f in known:
             out[known[f][0]] = known[f][1]
+        elif f.startswith("pop") and f[3:].isdigit() and int(f[3:]) >= 1:
+            out["population"] = int(f[3:])
         else:
-            raise QbinsError(f"bench variant {text!r}: unknown flag {f!r}; allowed {', '.join(known)} or KEY=VALUE")
+            raise QbinsError(
+                f"bench variant {text!r}: unknown flag {f!r}; allowed {', '.join(known)}, popS (S >= 1) or KEY=VALUE"
+            )
     return agent, out
 
 
@@ -94,17 +125,20 @@ def default_compile(agent_name: str, **overrides) -> bool:
     import qbins
     from qbins.fastpath import decide_compile
 
-    cfg = qbins.make_config(agent_name, ENV, **overrides)
+    cfg = qbins.make_config(agent_name, ENV, **{k: v for k, v in overrides.items() if k != "population"})
     return decide_compile(cfg.compile, cfg.device, cfg.steps - cfg.warmup_steps)[0]
 
 
-def qbins_env_rate(agent_name: str, warmup: int, steps: int, **overrides) -> float:
+def qbins_env_rate(agent_name: str, warmup: int, steps: int, population: int = 1, **overrides) -> float:
+    """Env steps per second after the warm-up (compile time excluded, as the run reports it);
+    for a population, the steps of all its seeds per second."""
     import qbins
 
     overrides.setdefault("compile", default_compile(agent_name, **overrides))
-    run = qbins.train(
+    runs = qbins.train_population(
         agent_name,
         ENV,
+        seeds=range(1, population + 1),
         steps=warmup + steps,
         warmup_steps=warmup,
         eval_every=0,
@@ -112,7 +146,7 @@ def qbins_env_rate(agent_name: str, warmup: int, steps: int, **overrides) -> flo
         q_episodes=0,
         **overrides,
     )
-    return run.summary["learn_steps_per_s"]  # compile time excluded (reported by the run)
+    return population * runs[0].summary["learn_steps_per_s"]  # every seed steps once per population step
 
 
 def _peer_settings(warmup: int) -> dict[str, Any]:

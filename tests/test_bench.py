@@ -9,6 +9,23 @@ def test_parse_variant_flags():
     assert parse_variant("ce") == ("ce", {})
     assert parse_variant("ce+eager+bf16") == ("ce", {"compile": False, "precision": "bf16"})
     assert parse_variant("sac+compile+hidden=16,16") == ("sac", {"compile": True, "hidden": (16, 16)})
+    assert parse_variant("ce+pop8") == ("ce", {"population": 8})
+
+
+def test_bad_variant_flag_is_one_line():
+    import pytest
+
+    from qbins.errors import QbinsError
+
+    with pytest.raises(QbinsError, match="unknown flag 'pop0'"):
+        parse_variant("ce+pop0")
+
+
+def test_bench_population_row(tmp_path):
+    table = run_bench(
+        agents=("ce+eager+pop3+hidden=16,16+batch_size=16",), steps=40, warmup=40, repeats=1, updates=3, peers=False
+    )
+    assert table.env_steps_per_s.iloc[0] > 0 and table.updates_per_s.iloc[0] > 0
 
 
 def test_bench_writes_table_with_matmul_rates(tmp_path):

@@ -1,0 +1,75 @@
+"""Where a population's update time goes: compiled `ce` updates of S seeds, per seed, under torch.profiler.
+
+Usage: python benchmarks/population_profile.py [--threads 1] [--sizes 1 2 4 8] [--updates 60]
+For each population size S (S=1 is the single run's own compiled update) prints seed-updates/s
+and the self CPU time per seed-update split into matmuls (mm/bmm/addmm/baddbmm), the compiled
+elementwise kernels (inductor's fused loops: Adam, Polyak, activations, losses) and the rest.
+If batching seeds paid, the per-seed matmul or overhead time would fall as S grows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from qbins.agents.compiled import PopulationUpdate
+from qbins.bench import _filled_agent
+from qbins.evaluation import cpu_model
+from qbins.fastpath import matmul_rates
+
+MATMULS = ("aten::mm", "aten::bmm", "aten::baddbmm", "aten::addmm", "aten::matmul")
+
+
+def updater(size: int):
+    """A function running one update of ``size`` seeds (the single agent's own for size 1)."""
+    pairs = [_filled_agent("ce", 256, compile=size == 1, seed=s) for s in range(1, size + 1)]
+    g = torch.Generator().manual_seed(0)
+    if size == 1:
+        agent, buf = pairs[0]
+        return lambda: agent.update(buf.sample(256, g))
+    pop = PopulationUpdate([a for a, _ in pairs], compile=True)
+    return lambda: pop([a.update_inputs(b.sample(256, g)) for a, b in pairs])
+
+
+def measure(size: int, updates: int) -> None:
+    step = updater(size)
+    for _ in range(20):  # compile, warm up
+        step()
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        step()
+    rate = updates * size / (time.perf_counter() - t0)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(updates):
+            step()
+    events = prof.key_averages()
+    per = updates * size  # seed-updates profiled
+    total = sum(e.self_cpu_time_total for e in events) / per
+    mm = sum(e.self_cpu_time_total for e in events if e.key in MATMULS) / per
+    fused = sum(e.self_cpu_time_total for e in events if "kernel" in e.key or e.key.startswith("cpp_fused")) / per
+    print(
+        f"S={size:>2}: {rate:6.1f} seed-updates/s | self CPU us per seed-update: total {total:7.0f}, "
+        f"matmuls {mm:6.0f}, compiled elementwise {fused:6.0f}, other {total - mm - fused:6.0f}",
+        flush=True,
+    )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--sizes", type=int, nargs="+", default=[1, 2, 4, 8])
+    p.add_argument("--updates", type=int, default=60)
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.set_flush_denormal(True)
+    rates = matmul_rates()
+    print(f"{cpu_model()}, {a.threads} thread(s); matmul 256^3 fp32 {rates['fp32']:.1f} GFLOP/s")
+    for size in a.sizes:
+        measure(size, a.updates)
+
+
+if __name__ == "__main__":
+    main()
