@@ -3,7 +3,8 @@
 Usage: python benchmarks/population_profile.py [--threads 1] [--sizes 1 2 4 8] [--updates 60]
 For each population size S (S=1 is the single run's own compiled update) prints seed-updates/s
 and the self CPU time per seed-update split into matmuls (mm/bmm/addmm/baddbmm), the compiled
-elementwise kernels (inductor's fused loops: Adam, Polyak, activations, losses) and the rest.
+elementwise kernels (inductor's fused loops: Adam, Polyak, activations, losses), dynamo's guard
+checks and the rest.
 If batching seeds paid, the per-seed matmul or overhead time would fall as S grows.
 """
 
@@ -49,10 +50,12 @@ def measure(size: int, updates: int) -> None:
     per = updates * size  # seed-updates profiled
     total = sum(e.self_cpu_time_total for e in events) / per
     mm = sum(e.self_cpu_time_total for e in events if e.key in MATMULS) / per
-    fused = sum(e.self_cpu_time_total for e in events if "kernel" in e.key or e.key.startswith("cpp_fused")) / per
+    fused = sum(e.self_cpu_time_total for e in events if "CompiledFxGraph" in e.key) / per  # inductor's fused loops
+    guards = sum(e.self_cpu_time_total for e in events if "Cache Lookup" in e.key) / per  # dynamo's guard checks
     print(
         f"S={size:>2}: {rate:6.1f} seed-updates/s | self CPU us per seed-update: total {total:7.0f}, "
-        f"matmuls {mm:6.0f}, compiled elementwise {fused:6.0f}, other {total - mm - fused:6.0f}",
+        f"matmuls {mm:6.0f}, compiled elementwise {fused:5.0f}, dynamo guards {guards:4.0f}, "
+        f"other {total - mm - fused - guards:5.0f}",
         flush=True,
     )
 
