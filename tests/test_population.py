@@ -168,3 +168,17 @@ def test_study_with_populations_writes_and_resumes_runs(tmp_path):
 def test_bad_population_size_is_one_line(tmp_path):
     with pytest.raises(QbinsError, match="--population 0 is invalid"):
         run_study(expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1,)), tmp_path, population=0)
+
+
+def test_report_charges_a_population_seed_its_share_of_the_wall_time():
+    from pathlib import Path
+
+    from qbins.analysis.load import Study
+    from qbins.analysis.report import add_derived
+
+    runs = pd.DataFrame(
+        dict(env="E", label=["ce", "ce"], seed=[1, 2], learn_steps_per_s=[100.0, 25.0], population_size=[1, 4])
+    )
+    metrics = pd.DataFrame(columns=["env", "label", "seed", "split", "metric", "value", "episode"])
+    out = add_derived(Study(Path("."), runs, pd.DataFrame(), metrics, pd.DataFrame())).runs
+    assert out.s_per_step.tolist() == [0.01, 0.01]  # 25 steps/s for each of 4 seeds = 100 seed-steps/s
