@@ -16,27 +16,15 @@ import time
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from qbins.agents.compiled import PopulationUpdate
-from qbins.bench import _filled_agent
+from qbins.bench import update_step
 from qbins.evaluation import cpu_model
 from qbins.fastpath import matmul_rates
 
 MATMULS = ("aten::mm", "aten::bmm", "aten::baddbmm", "aten::addmm", "aten::matmul")
 
 
-def updater(size: int):
-    """A function running one update of ``size`` seeds (the single agent's own for size 1)."""
-    pairs = [_filled_agent("ce", 256, compile=size == 1, seed=s) for s in range(1, size + 1)]
-    g = torch.Generator().manual_seed(0)
-    if size == 1:
-        agent, buf = pairs[0]
-        return lambda: agent.update(buf.sample(256, g))
-    pop = PopulationUpdate([a for a, _ in pairs], compile=True)
-    return lambda: pop([a.update_inputs(b.sample(256, g)) for a, b in pairs])
-
-
 def measure(size: int, updates: int) -> None:
-    step = updater(size)
+    step, _ = update_step("ce", 256, size, compile=True)  # size 1: the single run's own compiled update
     for _ in range(20):  # compile, warm up
         step()
     t0 = time.perf_counter()

@@ -40,42 +40,34 @@ def _filled_agent(agent_name: str, batch: int, **overrides):
     return agent, buf
 
 
-def update_rate(agent_name: str, updates: int, batch: int = 256, population: int = 1, **overrides) -> float:
-    """Updates per second on a filled buffer; for a population, seed-updates per second (S per call)."""
+def update_step(agent_name: str, batch: int = 256, population: int = 1, **overrides):
+    """A function running one update on filled buffers: the agent's own (``population`` 1), or one
+    vmapped update of ``population`` seeds (``PopulationUpdate``). Returns (step, seeds per call)."""
     overrides.setdefault("compile", default_compile(agent_name, **overrides))
-    if population > 1:
-        return _population_update_rate(agent_name, updates, batch, population, **overrides)
-    agent, buf = _filled_agent(agent_name, batch, **overrides)
-    batch = agent.cfg.batch_size  # a variant may set its own
     g = torch.Generator().manual_seed(0)
-    for _ in range(20):
-        agent.update(buf.sample(batch, g))
-    t0 = time.perf_counter()
-    for _ in range(updates):
-        agent.update(buf.sample(batch, g))
-    return updates / (time.perf_counter() - t0)
-
-
-def _population_update_rate(agent_name: str, updates: int, batch: int, population: int, **overrides) -> float:
+    if population == 1:
+        agent, buf = _filled_agent(agent_name, batch, **overrides)
+        batch = agent.cfg.batch_size  # a variant may set its own
+        return (lambda: agent.update(buf.sample(batch, g))), 1
     from qbins.agents.compiled import PopulationUpdate
 
     compile = overrides.pop("compile")
     pairs = [_filled_agent(agent_name, batch, **overrides, compile=False, seed=s) for s in range(1, population + 1)]
-    agents = [a for a, _ in pairs]
-    pop = PopulationUpdate(agents, compile=compile)
-    batch = agents[0].cfg.batch_size
-    g = torch.Generator().manual_seed(0)
+    pop = PopulationUpdate([a for a, _ in pairs], compile=compile)
+    batch = pairs[0][0].cfg.batch_size
+    return (lambda: pop([a.update_inputs(b.sample(batch, g)) for a, b in pairs])), population
 
-    def step():
-        return pop([a.update_inputs(b.sample(batch, g)) for a, b in pairs])
 
+def update_rate(agent_name: str, updates: int, batch: int = 256, population: int = 1, **overrides) -> float:
+    """Updates per second on a filled buffer; for a population, seed-updates per second (S per call)."""
+    step, seeds = update_step(agent_name, batch, population, **overrides)
     for _ in range(20):
         step()
     t0 = time.perf_counter()
     for _ in range(updates):
         metrics = step()
     float(metrics["critic_loss"].sum())  # wait for the last update
-    return updates * population / (time.perf_counter() - t0)
+    return updates * seeds / (time.perf_counter() - t0)
 
 
 def update_flops(agent_name: str, batch: int = 256, **overrides) -> float:

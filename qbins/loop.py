@@ -358,7 +358,7 @@ def train_population(
         threads.close()
 
 
-@dataclass
+@dataclass(eq=False)  # members are compared by identity (``m in ready``), never field by field
 class _Member:
     """One seed of a population: env, agent, buffer, RNG streams, bookkeeping, run directory."""
 
@@ -377,6 +377,7 @@ class _Member:
     ep: Episode | None = None
     rng: torch.Tensor | None = None  # its torch RNG state while other seeds draw (populations only)
     ended: bool = False  # its episode ended at this step
+    terminated: bool = False  # ... and the MDP terminated (no bootstrap)
     inputs: Any = None  # its last update's inputs
     result: Any = None  # summary, or the exception that stopped it
     final: dict[str, Any] | None = None  # its checkpoint when it finished
@@ -578,7 +579,7 @@ def _finish(m: _Member, clock: _Clock, extra: dict[str, Any]) -> None:
         m.eval_env.close()
         m.final = checkpoint(agent, cfg)
         if m.out is not None:
-            _write_run(m.out, cfg, m.state, agent, summary, m.final)
+            _write_run(m.out, m.state, summary, m.final)
         if m.tb is not None:
             m.tb.close()
         m.result = summary
@@ -596,10 +597,10 @@ def _load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
     return saved
 
 
-def _write_run(out: Path, cfg: Config, state: LoopState, agent, summary: dict[str, Any], ckpt=None) -> None:
+def _write_run(out: Path, state: LoopState, summary: dict[str, Any], ckpt: dict[str, Any]) -> None:
     """The run's files; summary.json last (its presence means the run finished)."""
     io.write_csv(out / "metrics.csv", pd.DataFrame(state.rows, columns=METRIC_COLUMNS))
-    io.write_torch(out / "checkpoint.pt", checkpoint(agent, cfg) if ckpt is None else ckpt)
+    io.write_torch(out / "checkpoint.pt", ckpt)
     io.write_json(out / "summary.json", summary)
     (out / RESUME_FILE).unlink(missing_ok=True)  # the run is finished: its resume state is not needed
 

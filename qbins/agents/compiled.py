@@ -76,6 +76,11 @@ class Layout:
             self.opt_params[attr] = [by_id[id(p)] for g in opt.param_groups for p in g["params"]]
             self.hyper[attr] = (opt.defaults["lr"], *opt.defaults["betas"], opt.defaults["eps"])
         # made here, not while tracing (dynamo refuses modules created inside the compiled function)
+        # Polyak pairs (target name, online name) per online module with a ``<module>_target`` copy
+        self.targets = {
+            m: [(f"{m}_target.{n[len(m) + 1 :]}", n) for n in self.opt_params.get(f"{m}_opt", ())]
+            for m in ("critic", "actor")
+        }
         paths = ("_target", "critic.loss", "critic.q_value", "actor", "actor.sample")
         self.methods = {p: _Method(agent, p) for p in paths}
 
@@ -121,11 +126,9 @@ class Layout:
 
     def polyak(self, T: dict[str, Tensor], online: str, tau: float) -> None:
         """theta_target <- (1 - tau) theta_target + tau theta_online, for ``<online>_target``."""
-        prefix = f"{online}."
-        for n in self.module_names:
-            if n.startswith(prefix) and n in self.opt_params.get(f"{online}_opt", ()):
-                t = T[f"{online}_target.{n[len(prefix) :]}"]
-                t.copy_(torch.lerp(t, T[n], tau)) if self.batched else t.lerp_(T[n], tau)
+        for target, n in self.targets[online]:
+            t = T[target]
+            t.copy_(torch.lerp(t, T[n], tau)) if self.batched else t.lerp_(T[n], tau)
 
 
 def deterministic_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, rtg, noise, do_actor: bool):
@@ -207,12 +210,13 @@ class _Compiled:
     """The update of one agent or a population: ``T``, the step function per static flag, compile
     time measured apart; falls back to the uncompiled function when no compiler works."""
 
-    def __init__(self, agent, step: Callable, optimizers: Sequence[str], compile: bool, T=None, batched=False):
+    def __init__(self, agent, step: Callable, optimizers: Sequence[str], compile: bool, population=None):
+        """``population``: the agents whose stacked tensors the vmapped step updates (``agent`` first)."""
         self.agent, self.compile = agent, compile
+        self.batched = batched = population is not None
         self.layout = Layout(agent, optimizers, batched)
-        self.T = self.layout.tensors(agent) if T is None else T
+        self.T = stack_agents(population, self.layout) if batched else self.layout.tensors(agent)
         self._step = partial(step, self.layout, agent.cfg.tau)
-        self.batched = batched
         if compile:
             _allow_many_graphs()
         if batched:  # vmap's per-op fallback warnings (e.g. prims::fma while compiling) say nothing to a user
@@ -296,8 +300,7 @@ class PopulationUpdate(_Compiled):
                 raise QbinsError("a population needs agents of one config that differ only in their seed")
         step = sac_step if hasattr(first, "log_alpha") else deterministic_step
         opts = ("alpha_opt", "critic_opt", "actor_opt") if step is sac_step else ("critic_opt", "actor_opt")
-        layout = Layout(first, opts)
-        super().__init__(first, step, opts, compile, T=stack_agents(agents, layout), batched=True)
+        super().__init__(first, step, opts, compile, population=agents)
         self.agents = list(agents)
 
     def __call__(self, inputs: Sequence[tuple[tuple[Tensor, ...], bool]]) -> dict[str, Tensor]:
