@@ -121,6 +121,17 @@ def test_too_few_seeds_are_not_called(tmp_path):
     c = claims(load_study(tmp_path)).set_index("claim")
     verdict = c.loc["CE final return significantly above SAC (paired t-test, every task)"].verdict
     assert verdict == "not measurable at this scale"
+    assert c.scale.iloc[0].startswith("1 task(s), 3 seeds, ")
+
+
+def test_scale_gives_the_range_of_seeds_when_agents_differ(tmp_path):
+    fabricate(tmp_path / "a", ["ce"], seeds=range(1, 6))
+    fabricate(tmp_path / "b", ["sac"], seeds=range(1, 3))
+    (tmp_path / "a" / "Pendulum-v1" / "ce").rename(tmp_path / "b" / "Pendulum-v1" / "ce")
+    results = pd.concat([pd.read_csv(tmp_path / d / "results.csv") for d in ("a", "b")])
+    results.to_csv(tmp_path / "b" / "results.csv", index=False)
+    scale = claims(load_study(tmp_path / "b")).scale.iloc[0]
+    assert scale.startswith("1 task(s), 2-5 seeds, "), scale
 
 
 def test_report_files_on_a_fabricated_study(tmp_path):

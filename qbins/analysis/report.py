@@ -272,7 +272,8 @@ def _scale(study: Study, envs=None) -> str:
     r = study.runs if envs is None else study.runs[study.runs.env.isin(envs)]
     if r.empty:
         return "-"
-    seeds = r.groupby(["env", "label"]).seed.nunique().min()
+    per = r.groupby(["env", "label"]).seed.nunique()  # seeds per (task, agent)
+    seeds = f"{per.min()}" if per.min() == per.max() else f"{per.min()}-{per.max()}"
     c = study.configs if envs is None else study.configs[study.configs.env.isin(envs)]
     eps = sorted({int(e) for e in c.get("episodes", pd.Series(dtype=float)).fillna(0)} - {0})
     if eps:
