@@ -4,7 +4,7 @@ Every contender trains Pendulum-v1 with 2x256 MLPs, batch 256, one update per en
 same warm-up of random actions; "env steps/s" counts the steps after the warm-up (env stepping,
 acting, storing and updating). "updates/s" times the update alone on a filled buffer. FLOPs per
 update are counted by ``torch.utils.flop_counter`` (forward and backward of every matmul); the
-roofline is the machine's measured fp32 matmul rate.
+roofline is the machine's measured matmul rate at 1024^3 in the variant's precision (fp32, or bf16 for +bf16).
 """
 
 from __future__ import annotations
@@ -208,6 +208,7 @@ def run_bench(
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     peak = matmul_rate(torch.float32, n=1024, seconds=0.2)
+    peak_bf16 = matmul_rate(torch.bfloat16, n=1024, seconds=0.2)
     mm = matmul_rates()
     print(f"machine: {cpu_model()}; matmul 256^3: fp32 {mm['fp32']:.1f} GFLOP/s, bf16 {mm['bf16']:.1f}", flush=True)
     rows: list[dict[str, Any]] = []
@@ -239,10 +240,11 @@ def run_bench(
         if agent is not None:
             ups = [update_rate(agent[0], updates, **agent[1]) for _ in range(repeats)]
             flops = update_flops(agent[0], **agent[1])
+            top = peak_bf16 if agent[1].get("precision") == "bf16" else peak  # the variant's own precision
             row.update(
                 updates_per_s=statistics.median(ups),
                 mflop_per_update=flops / 1e6,
-                roofline_pct=100 * flops * statistics.median(ups) / (peak * 1e9),
+                roofline_pct=100 * flops * statistics.median(ups) / (top * 1e9),
             )
         rows.append(row)
         print(json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
@@ -252,6 +254,7 @@ def run_bench(
         table["x_sb3_sac"] = table.env_steps_per_s / ref.iloc[0]
     table.attrs = {
         "peak_gflops": peak,
+        "peak_bf16_gflops": peak_bf16,
         "matmul256_fp32_gflops": mm["fp32"],
         "matmul256_bf16_gflops": mm["bf16"],
         "machine": f"{cpu_model()}, {platform.platform()}, {torch.get_num_threads()} torch threads",
@@ -290,7 +293,8 @@ def to_markdown(table: pd.DataFrame, command: str) -> str:
         f"Command: `{command}`",
         "",
         f"Machine: {meta['machine']}; torch {meta['torch']}; measured fp32 matmul peak "
-        f"{meta['peak_gflops']:.0f} GFLOP/s (1024^3); at the networks' 256^3 shape fp32 "
+        f"{meta['peak_gflops']:.0f} GFLOP/s (1024^3; bf16 {meta.get('peak_bf16_gflops', float('nan')):.0f}, "
+        "the roofline of +bf16 rows); at the networks' 256^3 shape fp32 "
         f"{meta.get('matmul256_fp32_gflops', float('nan')):.1f} and bf16 "
         f"{meta.get('matmul256_bf16_gflops', float('nan')):.1f} GFLOP/s. "
         f"Pendulum-v1, 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
