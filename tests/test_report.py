@@ -229,3 +229,17 @@ def test_mountaincar_solved_rule_and_new_claims_are_data():
         "CE solves MountainCar", "ours", "final return", "solves", dict(env="MountainCarContinuous-v0", threshold=90.0)
     )
     assert evaluate(SimpleNamespace(runs=runs[runs.label == "ce"]), [mine]).verdict.tolist() == ["reproduced"]
+
+
+def test_learning_curve_drops_steps_that_fewer_than_half_the_seeds_reached():
+    from qbins.analysis.figures import _mean_ci
+
+    df = pd.DataFrame(
+        {"seed": [1, 2, 3, 4, 1, 2, 3, 1], "step": [5, 5, 5, 5, 10, 10, 10, 15], "value": [1, 2, 3, 4, 2, 4, 6, 100.0]}
+    )
+    c = _mean_ci(df, "step", min_share=0.5)
+    assert list(c.index) == [5, 10]  # step 15: one seed of four
+    assert c.loc[10, "mean"] == 4.0 and c.loc[10, "n"] == 3
+    half = 4.302652729911275 * 2.0 / np.sqrt(3)  # t(0.975, 2 dof) * sd / sqrt(n)
+    assert np.isclose(c.loc[10, "lo"], 4.0 - half) and np.isclose(c.loc[10, "hi"], 4.0 + half)
+    assert list(_mean_ci(df, "step").index) == [5, 10, 15]

@@ -60,12 +60,17 @@ def _legend(ax) -> None:
         ax.legend()
 
 
-def _mean_ci(df: pd.DataFrame, x: str) -> pd.DataFrame:
-    """Mean and 95% t-interval over seeds of ``value`` at each ``x``."""
+def _mean_ci(df: pd.DataFrame, x: str, min_share: float = 0.0) -> pd.DataFrame:
+    """Mean and 95% t-interval over seeds of ``value`` at each ``x``, kept where at least
+    ``min_share`` of the seeds have a value: on tasks whose episodes vary in length, runs of an
+    episode budget end at different steps, and the last points' few survivors would make a mean
+    of one or two seeds with an interval of thousands."""
     g = df.groupby(x)["value"]
     m, s, n = g.mean(), g.std(ddof=1), g.count()
     half = stats.t.ppf(0.975, np.maximum(n - 1, 1)) * s / np.sqrt(n)
-    return pd.DataFrame({"mean": m, "lo": m - half.fillna(0), "hi": m + half.fillna(0)})
+    keep = n >= max(1, np.ceil(min_share * df["seed"].nunique())) if "seed" in df else n > 0
+    c = pd.DataFrame({"mean": m, "lo": m - half.fillna(0), "hi": m + half.fillna(0), "n": n})
+    return c[keep]
 
 
 def task_figures(
@@ -102,12 +107,17 @@ def task_figures(
             d = m[(m.split == split) & (m.metric == metric) & (m.label == lab)]
             if d.empty:
                 continue
-            c = _mean_ci(d, x)
+            c = _mean_ci(d, x, min_share=0.0 if x == "episode" else 0.5)
             ax.plot(c.index, c["mean"], color=palette[lab], label=lab, ls="--" if lab in DASHED else "-")
-            ax.fill_between(c.index, c["lo"], c["hi"], color=palette[lab], alpha=0.2)
+            band = (c["n"] >= 3).to_numpy()  # a t-interval of two seeds (1 dof) is 13 sd wide: no band
+            ax.fill_between(c.index, c["lo"], c["hi"], where=band, color=palette[lab], alpha=0.2)
     axes[0].set(xlabel="training episode", ylabel="training-episode return", title="return vs episodes")
-    axes[1].set(xlabel="environment steps", ylabel="evaluation return (deterministic)", title="return vs env steps")
-    fig.suptitle(f"{env}: learning curves (mean, 95% CI over seeds)")
+    axes[1].set(
+        xlabel="environment steps",
+        ylabel="evaluation return (deterministic)",
+        title="return vs env steps (where >= half the seeds got)",
+    )
+    fig.suptitle(f"{env}: learning curves (mean, 95% CI over seeds where >= 3 seeds)")
     _legend(axes[0])
     figs["learning_curve"] = _save(fig, out, f"{slug}_learning_curve")
 
