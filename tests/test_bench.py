@@ -28,36 +28,16 @@ def test_bench_population_row(tmp_path):
     assert table.env_steps_per_s.iloc[0] > 0 and table.updates_per_s.iloc[0] > 0
 
 
-def test_bench_writes_table_with_matmul_rates(tmp_path):
-    table = run_bench(
-        agents=("ce+eager+hidden=16,16+batch_size=16",),
-        steps=60,
-        warmup=40,
-        repeats=1,
-        updates=3,
-        peers=False,
-        out=tmp_path,
-    )
-    assert list(table.contender) == ["qbins ce+eager+hidden=16,16+batch_size=16"]
-    assert table.env_steps_per_s.iloc[0] > 0 and table.updates_per_s.iloc[0] > 0
+def test_bench_writes_table_with_matmul_rates_and_each_precisions_roofline(tmp_path):
+    variants = ("ce+eager+hidden=16,16+batch_size=16", "ce+eager+bf16+hidden=16,16+batch_size=16")
+    table = run_bench(agents=variants, steps=60, warmup=40, repeats=1, updates=3, peers=False, out=tmp_path)
+    assert list(table.contender) == [f"qbins {v}" for v in variants]
+    assert (table.env_steps_per_s > 0).all() and (table.updates_per_s > 0).all()
     meta = json.loads((tmp_path / "bench.json").read_text())["meta"]
     assert meta["matmul256_fp32_gflops"] > 0 and meta["matmul256_bf16_gflops"] > 0
-    assert meta["peak_gflops"] > 0 and meta["peak_bf16_gflops"] > 0  # each precision's roofline
-    md = to_markdown(table, "qbins bench --test")
-    assert "bf16" in md and "Command: `qbins bench --test`" in md and meta["machine"] in md
-
-
-def test_bf16_rows_use_the_bf16_roofline(tmp_path):
-    table = run_bench(
-        agents=("ce+eager+hidden=16,16+batch_size=16", "ce+eager+bf16+hidden=16,16+batch_size=16"),
-        steps=20,
-        warmup=20,
-        repeats=1,
-        updates=2,
-        peers=False,
-        out=tmp_path,
-    )
-    meta = json.loads((tmp_path / "bench.json").read_text())["meta"]
-    for row, peak in zip(table.itertuples(), (meta["peak_gflops"], meta["peak_bf16_gflops"])):
+    assert meta["peak_gflops"] > 0 and meta["peak_bf16_gflops"] > 0
+    for row, peak in zip(table.itertuples(), (meta["peak_gflops"], meta["peak_bf16_gflops"])):  # bf16 row: bf16 peak
         expected = 100 * row.mflop_per_update * 1e6 * row.updates_per_s / (peak * 1e9)
         assert abs(row.roofline_pct - expected) < 1e-9 * max(1.0, expected)
+    md = to_markdown(table, "qbins bench --test")
+    assert "bf16" in md and "Command: `qbins bench --test`" in md and meta["machine"] in md

@@ -68,7 +68,7 @@ def _mean_ci(df: pd.DataFrame, x: str, min_share: float = 0.0) -> pd.DataFrame:
     g = df.groupby(x)["value"]
     m, s, n = g.mean(), g.std(ddof=1), g.count()
     half = stats.t.ppf(0.975, np.maximum(n - 1, 1)) * s / np.sqrt(n)
-    keep = n >= max(1, np.ceil(min_share * df["seed"].nunique())) if "seed" in df else n > 0
+    keep = n >= max(1, np.ceil(min_share * df["seed"].nunique()))
     c = pd.DataFrame({"mean": m, "lo": m - half.fillna(0), "hi": m + half.fillna(0), "n": n})
     return c[keep]
 
