@@ -114,6 +114,8 @@ def test_claims_on_a_synthetic_study_with_known_answers(tmp_path):
     assert c.loc["SAC takes 0.8-1.2 s per training episode"].verdict == "reproduced"  # fabricated 1.0 s
     assert c.loc["CE takes 0.33-0.7 s per training episode"].verdict == "not reproduced"  # fabricated 0.3 s
     assert c.loc["CE has about 11,000-13,000 parameters"].measured == "Pendulum-v1: 147,252"
+    spike = c.loc["Pendulum loss spikes: SAC up to ~7,000"]  # fabricated max |critic loss| 3.0 vs ~7,000
+    assert spike.measured == "Pendulum-v1: 3" and spike.verdict == "not reproduced"
 
 
 def test_too_few_seeds_are_not_called(tmp_path):
@@ -157,6 +159,10 @@ def test_report_files_on_a_fabricated_study(tmp_path):
         assert len(pd.read_csv(tmp_path / "r" / "tables" / f"{t}.csv")) > 0
     html = (tmp_path / "r" / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(kinds)
+    verdicts = pd.read_csv(tmp_path / "r" / "tables" / "claims.csv").verdict.value_counts()
+    # only the verdict column is coloured (a note that starts with "reproduced when ..." is not)
+    assert html.count("class='reproduced'") == verdicts.get("reproduced", 0) > 0
+    assert html.count("class='not-reproduced'") == verdicts.get("not reproduced", 0) > 0
 
 
 def test_report_on_real_study_runs(tmp_path):

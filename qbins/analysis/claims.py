@@ -83,9 +83,10 @@ def not_comparable(study, metric: str, a: str, b: str, why: str):
     return text, ("not comparable" if text != "-" else NM), envs, "; ".join(x for x in (why, note) if x)
 
 
-def absolute(study, metric: str, a: str, lo: float, hi: float, note: str = ""):
+def absolute(study, metric: str, a: str, lo: float, hi: float, note: str = "", env: str | None = None):
+    """Mean of ``metric`` per task (or on ``env`` alone); reproduced when every value is in [lo, hi]."""
     a, knote = _label(study, a)
-    envs = _envs(study, a)
+    envs = [e for e in _envs(study, a) if env is None or e == env]
     if not envs or metric not in study.runs:
         return "-", NM, envs, note
     vals = {e: _mean(study, metric, a, e) for e in envs}
@@ -191,6 +192,8 @@ _STEP = "wall time per training step after the warm-up (evaluation and compilati
 _EPISODE = "wall time per learning episode; on every task but Pendulum episode length depends on the policy, so an "
 _EPISODE += "agent that crashes early looks faster: shown as the paper measures it, judged per step above"
 _LOSS = "cross-entropy (nats) vs MSE (squared return units): the ratio mixes units"
+_SPIKE = "both are MSE critics (squared return units), so the magnitude is comparable with the paper's; it "
+_SPIKE += "depends on how the loss is logged (we log per-episode means, which smooth single-update spikes)"
 _QVOL = "std of first differences of the per-episode mean Q estimate (task value units, every agent has it)"
 
 CLAIMS: list[Claim] = [
@@ -329,11 +332,11 @@ CLAIMS: list[Claim] = [
     ),
     *(
         Claim(
-            f"SAC/CTD4 loss spikes: {b.upper()} up to ~{v:,}",
-            "Table 3",
-            "max |per-episode critic loss|",
+            f"Pendulum loss spikes: {b.upper()} up to ~{v:,}",
+            "Table 3, 4.5.5 (Figure 16a)",
+            "max |per-episode mean critic loss| on Pendulum-v1, mean over seeds",
             "absolute",
-            dict(metric="critic_loss_max_abs", a=b, lo=0.5 * v, hi=2.0 * v, note=_LOSS),
+            dict(metric="critic_loss_max_abs", a=b, lo=0.5 * v, hi=2.0 * v, note=_SPIKE, env="Pendulum-v1"),
         )
         for b, v in (("sac", 7000), ("ctd4", 10000))
     ),

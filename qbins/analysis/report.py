@@ -107,10 +107,10 @@ def to_html(blocks: list[Block], title: str) -> str:
             rows = []
             for row in df.itertuples(index=False):
                 cells = []
-                for v in row:
+                for col, v in zip(df.columns, row, strict=True):
                     cls = " class='num'" if isinstance(v, int | float | np.number) else ""
-                    if isinstance(v, str) and v.startswith(("reproduced", "not reproduced")):
-                        cls = " class='reproduced'" if v.startswith("reproduced") else " class='not-reproduced'"
+                    if col == "verdict" and v in ("reproduced", "not reproduced"):
+                        cls = f" class='{v.replace(' ', '-')}'"
                     cells.append(f"<td{cls}>{html.escape(_fmt(v))}</td>")
                 rows.append("<tr>" + "".join(cells) + "</tr>")
             cap = f"<caption>{html.escape(b.caption)}</caption>" if b.caption else ""
