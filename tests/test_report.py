@@ -141,6 +141,9 @@ def test_report_files_on_a_fabricated_study(tmp_path):
     md = make_report(tmp_path / "s", tmp_path / "r")
     text = md.read_text()
     assert "Claims of the paper" in text and "Table 2" in text
+    # the fabricated summaries record no speed settings: the configs' values are counted instead
+    assert "precision: fp32 (18 runs); device: cpu (18 runs)" in text
+    assert "population size: not recorded (18 runs)" in text
     figs = list((tmp_path / "r" / "figures").glob("*"))
     kinds = {"losses", "learning_curve", "final_return", "train_time", "summary"}
     for kind in kinds:

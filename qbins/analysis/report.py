@@ -311,6 +311,27 @@ def _budget_text(study: Study) -> str:
     return base + f"These runs: step budgets of {'/'.join(f'{int(x):,}' for x in sorted(set(c.steps)))} steps."
 
 
+def _settings_text(study: Study) -> str:
+    """The speed settings the runs trained with, counted over runs (from summaries, else configs)."""
+    r, c = study.runs, study.configs.set_index(["env", "label", "seed"])
+    parts = []
+    for what, col, cfg_col in (
+        ("compiled update", "compiled", "compile"),
+        ("torch threads per process", "torch_threads", "threads"),
+        ("population size", "population_size", None),
+        ("precision", "precision_used", "precision"),
+        ("device", None, "device"),
+    ):
+        vals = r[col] if col in r else pd.Series([np.nan] * len(r), index=r.index)
+        if cfg_col is not None and cfg_col in c:
+            cfg = c[cfg_col].reindex(pd.MultiIndex.from_frame(r[["env", "label", "seed"]])).to_numpy()
+            vals = vals.where(vals.notna(), pd.Series(cfg, index=r.index))
+        vals = vals.map(lambda v: f"{v:g}" if isinstance(v, float) and np.isfinite(v) else v)
+        counts = vals.astype(object).where(vals.notna(), "not recorded").astype(str).value_counts()
+        parts.append(f"{what}: " + ", ".join(f"{k} ({n} runs)" for k, n in counts.items()))
+    return "Speed settings (from the runs' summaries and configs): " + "; ".join(parts) + "."
+
+
 def make_report(
     study_dir: str | Path,
     out: str | Path,
@@ -417,6 +438,7 @@ def make_report(
             f"{os.cpu_count()} cores. Report command: {cmd} --out {out}.",
         ),
         Block("p", _budget_text(study)),
+        Block("p", _settings_text(study)),
         Block(
             "p",
             "CPUs the runs trained on (from their summaries): "
