@@ -252,3 +252,21 @@ def test_learning_curve_drops_steps_that_fewer_than_half_the_seeds_reached():
     half = 4.302652729911275 * 2.0 / np.sqrt(3)  # t(0.975, 2 dof) * sd / sqrt(n)
     assert np.isclose(c.loc[10, "lo"], 4.0 - half) and np.isclose(c.loc[10, "hi"], 4.0 + half)
     assert list(_mean_ci(df, "step").index) == [5, 10, 15]
+
+
+def test_best_rule_tests_the_claimed_winner_against_the_best():
+    from types import SimpleNamespace
+
+    from qbins.analysis.claims import Claim, evaluate
+
+    sac, ctd4 = [10.0, 12.0, 11.0, 13.0, 14.0], [0.0, 1.0, 2.0, 3.0, 4.0]  # d = 10, 11, 9, 10, 10
+    runs = pd.DataFrame(
+        {"env": "BipedalWalker-v3", "label": ["sac"] * 5 + ["ctd4"] * 5, "seed": [*range(1, 6)] * 2}
+    ).assign(eval_return_mean=sac + ctd4)
+    claim = Claim("CTD4 is best", "t", "m", "best", dict(env="BipedalWalker-v3", winners=("ctd4",)))
+    row = evaluate(SimpleNamespace(runs=runs), [claim]).iloc[0]
+    # mean(d) = 10, sd(d) = sqrt(0.5): t = 10 / (sqrt(0.5) / sqrt(5)) = 31.62
+    assert row.verdict == "not reproduced" and row.measured.startswith("best: sac (12.0)")
+    assert row.note.startswith("sac vs ctd4, paired: t=31.62, p=") and row.note.endswith("(significant at 0.05)")
+    won = runs.assign(eval_return_mean=ctd4 + sac)
+    assert evaluate(SimpleNamespace(runs=won), [claim]).iloc[0].tolist()[-2:] == ["reproduced", ""]

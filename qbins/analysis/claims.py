@@ -101,11 +101,23 @@ def best(study, env: str, winners: tuple[str, ...], min_seeds: int = stats.MIN_S
         return "-", NM, [env], f"needs {env} with >= {min_seeds} seeds per agent"
     means = r.groupby("label").eval_return_mean.mean()
     win = {w for w in winners} | ({"ce"} if "kl" in winners else set())
+    top = str(means.idxmax())
+    notes = [KL_NOTE] if "kl" in winners else []
+    claimed = [w for w in means.index if w in win]
+    if top not in win and claimed:  # how far behind is the claimed winner: paired t-test over seeds
+        w = max(claimed, key=lambda x: means[x])
+        ga, gb = (r[r.label == x].set_index("seed").eval_return_mean for x in (top, w))
+        common = ga.index.intersection(gb.index)
+        t = stats.paired_test(ga.loc[common], gb.loc[common])
+        gap = f"t={t['t']:.2f}, p={t['p']:.3g}, n={t['n']}" if not t["reason"] else str(t["reason"])
+        call = stats.verdict_text(t)
+        sig = {"yes": "significant", "no": "not significant"}.get(call, call)
+        notes.insert(0, f"{top} vs {w}, paired: {gap} ({sig} at 0.05)")
     return (
-        f"best: {means.idxmax()} ({means.max():.1f}); " + ", ".join(f"{k} {v:.1f}" for k, v in means.items()),
-        "reproduced" if means.idxmax() in win else "not reproduced",
+        f"best: {top} ({means.max():.1f}); " + ", ".join(f"{k} {v:.1f}" for k, v in means.items()),
+        "reproduced" if top in win else "not reproduced",
         [env],
-        KL_NOTE if "kl" in winners else "",
+        "; ".join(notes),
     )
 
 
