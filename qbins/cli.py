@@ -245,7 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--study",
         choices=list(STUDIES),
         default="main",
-        help="main (agents as given), ablation (ce / sac+lower bound / ce+lower bound), batch_size",
+        help="main (agents as given), ablation (ce / sac+lower bound / ce+lower bound), batch_size, "
+        "critic (each critic option alone), losses (ce agents also with the Wasserstein and Hellinger losses)",
     )
     st.add_argument("--envs", nargs="+", default=None, help="task ids (replace the preset's)")
     st.add_argument("--agents", nargs="+", default=None, help="agents (replace the preset's)")

@@ -73,6 +73,22 @@ def test_named_studies():
     ]
     bs = expand(study="batch_size", envs=["Pendulum-v1"], agents=["ce", "sac"], seeds=(1,))
     assert sorted(s.config().batch_size for s in bs) == [64, 64, 128, 128, 256, 256]
+    losses = expand(study="losses", preset="paper", envs=["Pendulum-v1"], agents=["ce", "kl", "sac"], seeds=(1,))
+    assert [(s.label, s.agent) for s in losses] == [
+        ("ce", "ce"),
+        ("kl", "kl"),
+        ("sac", "sac"),
+        ("ce_wasserstein", "ce"),
+        ("ce_hellinger", "ce"),
+    ]
+    cfgs = {s.label: s.config() for s in losses}
+    assert [cfgs[k].loss for k in ("ce", "kl", "ce_wasserstein", "ce_hellinger")] == [
+        "ce",
+        "kl",
+        "wasserstein",
+        "hellinger",
+    ]
+    assert {c.episodes for c in cfgs.values()} == {100}  # the preset's budget, not a study's own
 
 
 @pytest.mark.parametrize(

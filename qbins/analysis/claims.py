@@ -70,7 +70,7 @@ def increase(study, metric: str, a: str, b: str, claimed: float):
     """100 (mean_a / mean_b - 1) per task; reproduced when within +-50% of the ``claimed`` increase."""
     envs = _envs(study, a, b)
     if not envs or metric not in study.runs:
-        return "-", NM, envs, f"needs runs labelled {a} and {b} (qbins study --study critic)"
+        return "-", NM, envs, f"needs runs labelled {a} and {b} (qbins study --study losses)"
     vals = {e: 100 * (_mean(study, metric, a, e) / _mean(study, metric, b, e) - 1) for e in envs}
     ok = all(0.5 * claimed <= v <= 1.5 * claimed for v in vals.values())
     text = "; ".join(f"{e}: {v:+.1f}%" for e, v in vals.items())

@@ -92,9 +92,19 @@ def _critic(agents, env):
     return [(label, agent, {**budget, **extra}) for label, agent, extra in variants]
 
 
+def _losses(agents, env):
+    """The paper's four distribution losses (section 3.5): each agent as given, and each agent whose
+    loss is cross-entropy again with the Wasserstein and the Hellinger loss (KL is ``kl``)."""
+    out = [(a, a, {}) for a in agents]
+    for a in agents:
+        if get_agent_spec(a).defaults.get("loss") == "ce":
+            out += [(f"{a}_{loss}", a, dict(loss=loss)) for loss in ("wasserstein", "hellinger")]
+    return out
+
+
 # what a named study runs when no --preset is given
 STUDY_DEFAULTS = {"critic": dict(envs=tuple(CRITIC_BUDGETS), seeds=(1, 2, 3, 4, 5))}
-STUDIES = {"main": _main, "ablation": _ablation, "batch_size": _batch_size, "critic": _critic}
+STUDIES = {"main": _main, "ablation": _ablation, "batch_size": _batch_size, "critic": _critic, "losses": _losses}
 
 
 @dataclass(frozen=True)
