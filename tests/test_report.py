@@ -235,9 +235,19 @@ def test_mountaincar_solved_rule_and_new_claims_are_data():
     row = c.loc["Every method solves MountainCarContinuous (return >= 90)"]
     assert row.verdict == "not reproduced" and "sac: 1/2 seeds >= 90" in row.measured and "ce: 2/2" in row.measured
     mine = Claim(
-        "CE solves MountainCar", "ours", "final return", "solves", dict(env="MountainCarContinuous-v0", threshold=90.0)
+        "CE solves MountainCar",
+        "ours",
+        "final return",
+        "solves",
+        dict(env="MountainCarContinuous-v0", threshold=90.0, labels=("ce",)),
     )
     assert evaluate(SimpleNamespace(runs=runs[runs.label == "ce"]), [mine]).verdict.tolist() == ["reproduced"]
+    # agents beyond the paper's methods are shown but do not decide; a missing paper method leaves it open
+    extra = pd.concat([runs[runs.label == "ce"], runs[runs.label == "ce"].assign(label="td3", eval_return_mean=0.0)])
+    row = evaluate(SimpleNamespace(runs=extra)).set_index("claim").loc[row.name]
+    assert row.verdict == "not measurable at this scale" and "td3: 0/2" in row.measured and "sac, ctd4" in row.note
+    solved = pd.concat([extra, *(runs[runs.label == "ce"].assign(label=x) for x in ("sac", "ctd4"))])
+    assert evaluate(SimpleNamespace(runs=solved)).set_index("claim").loc[row.name].verdict == "reproduced"
 
 
 def test_learning_curve_drops_steps_that_fewer_than_half_the_seeds_reached():

@@ -173,19 +173,29 @@ def equal(study, a: str, b: str, tol: float = 1.0):
     )
 
 
-def solves(study, env: str, threshold: float):
-    """Every agent solves ``env``: its final return reaches the task's threshold on every seed."""
+def solves(study, env: str, threshold: float, labels: tuple[str, ...] = ("ce", "kl", "sac", "ctd4")):
+    """Every one of ``labels`` (the paper's methods) reaches ``threshold`` on ``env`` on every seed.
+
+    Every agent that ran on ``env`` is shown; one of ``labels`` that fails on a seed refutes the
+    claim even while others have not run yet; otherwise a missing one leaves it unmeasurable."""
     r = study.runs[study.runs.env == env]
-    missing = sorted(set(study.runs.label) - set(r.label))
-    if r.empty or missing:
-        return "-", NM, [env], f"no runs on {env} yet for {', '.join(missing)}" if missing else ""
+    need = list(dict.fromkeys(_label(study, lab)[0] for lab in labels))
+    missing = [lab for lab in need if lab not in set(r.label)]
+    if r.empty:
+        return "-", NM, [env], f"no runs on {env} yet"
     per = r.groupby("label").eval_return_mean
     frac = per.apply(lambda x: int((x >= threshold).sum())).astype(int)
     n = per.count()
     text = "; ".join(
         f"{lab}: {frac[lab]}/{n[lab]} seeds >= {threshold:g} (mean {per.mean()[lab]:.1f})" for lab in n.index
     )
-    return text, "reproduced" if bool((frac == n).all()) else "not reproduced", [env], ""
+    judged = [lab for lab in need if lab in n.index]
+    notes = [f"judged on {', '.join(judged)}" + (" (kl on ce's runs)" if "kl" in labels and "ce" in judged else "")]
+    if any(frac[lab] < n[lab] for lab in judged):
+        return text, "not reproduced", [env], "; ".join(notes)
+    if missing:
+        return text, NM, [env], f"no runs on {env} yet for {', '.join(missing)}"
+    return text, "reproduced", [env], "; ".join(notes)
 
 
 RULES: dict[str, Callable[..., tuple]] = {
