@@ -280,3 +280,17 @@ def test_best_rule_tests_the_claimed_winner_against_the_best():
     assert row.note.startswith("sac vs ctd4, paired: t=31.62, p=") and row.note.endswith("(significant at 0.05)")
     won = runs.assign(eval_return_mean=ctd4 + sac)
     assert evaluate(SimpleNamespace(runs=won), [claim]).iloc[0].tolist()[-2:] == ["reproduced", ""]
+
+
+def test_table2_fills_keys_older_runs_lack_and_blanks_categorical_fields_of_other_critics(tmp_path):
+    from qbins.analysis.report import table2
+
+    fabricate(tmp_path, ["ce", "sac"], seeds=range(1, 3))
+    for s in (1, 2):  # a run made before qbins had the `loss` and `target` keys
+        f = tmp_path / "Pendulum-v1" / "ce" / f"seed_{s}" / "config.json"
+        cfg = json.loads(f.read_text())
+        del cfg["loss"], cfg["target"]
+        f.write_text(json.dumps(cfg))
+    t = table2(load_study(tmp_path)).set_index("label")
+    assert t.loc["ce", ["num_atoms", "loss", "target", "episodes"]].tolist() == [51, "ce", "c51", 0]
+    assert t.loc["sac", ["num_atoms", "loss", "target"]].tolist() == ["-", "-", "-"]

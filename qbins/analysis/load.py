@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 
 import pandas as pd
 
+from qbins.config import Config
 from qbins.errors import QbinsError
 
 
@@ -29,11 +30,13 @@ def load_study(path: str | Path) -> Study:
     ok, failed = table[table.status == "ok"].copy(), table[table.status != "ok"].copy()
     if ok.empty:
         raise QbinsError(f"study {str(path)!r} has no finished runs")
+    # a key added to qbins after a run was made counts as its default (as the study's resume check does)
+    defaults = {f.name: f.default for f in fields(Config) if f.default is not MISSING}
     configs, metrics = [], []
     for row in ok.itertuples():
         run_dir = path / row.path
         cfg = json.loads((run_dir / "config.json").read_text())
-        configs.append({"env": row.env, "label": row.label, "seed": row.seed, **cfg})
+        configs.append({**defaults, "env": row.env, "label": row.label, "seed": row.seed, **cfg})
         m = pd.read_csv(run_dir / "metrics.csv")
         m.insert(0, "seed", row.seed)
         m.insert(0, "label", row.label)

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from qbins import io
+from qbins.agents import AGENTS
 from qbins.analysis import claims as claims_mod
 from qbins.analysis import stats
 from qbins.analysis.figures import colours, task_figures
@@ -36,9 +37,12 @@ HYPER = [
     "v_min",
     "v_max",
     "num_atoms",
+    "loss",
+    "target",
     "tau",
     "buffer_size",
     "steps",
+    "episodes",
     "warmup_steps",
     "hidden",
     "exploration",
@@ -182,6 +186,10 @@ def solved_table(study: Study) -> pd.DataFrame:
 def table2(study: Study) -> pd.DataFrame:
     c = study.configs.copy()
     c["hidden"] = c["hidden"].map(lambda h: "x".join(map(str, h)))
+    categorical = c.agent.map(lambda a: a in AGENTS and "loss" in AGENTS[a].defaults)
+    for col in ("num_atoms", "loss", "target"):  # fields only a categorical critic reads
+        if col in c:
+            c[col] = c[col].astype(object).where(categorical, "-")
     cols = [h for h in HYPER if h in c]
     return c.groupby(["env", "label"], sort=False)[cols].first().reset_index()
 
