@@ -321,7 +321,7 @@ def _budget_text(study: Study) -> str:
 
 def _settings_text(study: Study) -> str:
     """The speed settings the runs trained with, counted over runs (from summaries, else configs)."""
-    r, c = study.runs, study.configs.set_index(["env", "label", "seed"])
+    r, c = study.runs, study.configs  # one row per finished run each, in the same order (load_study)
     parts = []
     for what, col, cfg_col in (
         ("compiled update", "compiled", "compile"),
@@ -332,8 +332,7 @@ def _settings_text(study: Study) -> str:
     ):
         vals = r[col] if col in r else pd.Series([np.nan] * len(r), index=r.index)
         if cfg_col is not None and cfg_col in c:
-            cfg = c[cfg_col].reindex(pd.MultiIndex.from_frame(r[["env", "label", "seed"]])).to_numpy()
-            vals = vals.where(vals.notna(), pd.Series(cfg, index=r.index))
+            vals = vals.where(vals.notna(), pd.Series(c[cfg_col].to_numpy(), index=r.index))
         vals = vals.map(lambda v: f"{v:g}" if isinstance(v, float) and np.isfinite(v) else v)
         counts = vals.astype(object).where(vals.notna(), "not recorded").astype(str).value_counts()
         parts.append(f"{what}: " + ", ".join(f"{k} ({n} runs)" for k, n in counts.items()))
