@@ -136,11 +136,13 @@ def _study(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from qbins.analysis.report import make_report
 
-    if not Path(args.study_dir).is_dir():
-        raise QbinsError(f"study directory {args.study_dir!r} does not exist")
+    also = tuple(getattr(args, "also", None) or ())
+    for d in (args.study_dir, *also):
+        if not Path(d).is_dir():
+            raise QbinsError(f"study directory {d!r} does not exist")
     out = args.out or str(Path(args.study_dir) / "report")
     kw = {"title": args.title} if getattr(args, "title", None) else {}
-    md = make_report(args.study_dir, out, markdown_copy=getattr(args, "markdown", None), **kw)
+    md = make_report(args.study_dir, out, markdown_copy=getattr(args, "markdown", None), also=also, **kw)
     print(f"report: {md} and {Path(out) / 'report.html'}")
     return 0
 
@@ -277,6 +279,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default=None, help="report directory (default STUDY_DIR/report)")
     rp.add_argument("--markdown", default=None, help="also write the Markdown here (e.g. docs/reproduction.md)")
     rp.add_argument("--title", default=None, help="the report's title")
+    rp.add_argument(
+        "--also",
+        action="append",
+        metavar="DIR",
+        default=None,
+        help="another study directory: a claim STUDY_DIR cannot measure is judged on the first --also study "
+        "that can (repeatable; e.g. a loss-cost study timed on one machine)",
+    )
     rp.set_defaults(func=_report)
 
     rr = sub.add_parser("reproduce", help="run a study preset, then its report")

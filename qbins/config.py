@@ -241,6 +241,11 @@ def _literal_values(name: str) -> tuple[str, ...]:
     return get_args(t) if get_origin(t) is Literal else ()
 
 
+def config_defaults() -> dict[str, Any]:
+    """Field name -> default: what a key missing from an older run's config.json counts as."""
+    return {f.name: f.default for f in dataclasses.fields(Config) if f.default is not dataclasses.MISSING}
+
+
 def field_help() -> dict[str, str]:
     """Field name -> help string."""
     return {f.name: f.metadata["help"] for f in dataclasses.fields(Config)}

@@ -110,6 +110,21 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def cpu_flags() -> str:
+    """The CPU features that set matmul speed (AVX2, AVX-512, AVX512-BF16, AMX), space-separated; two
+    CPUs with one model name (e.g. "AMD EPYC") can differ in them. Empty off Linux."""
+    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    have = set(line.split(":", 1)[1].split())
+                    return " ".join(f for f in wanted if f in have)
+    except OSError:
+        pass
+    return ""
+
+
 def code_version() -> str:
     """qbins' version, plus the git commit of its source tree when it runs from a checkout."""
     import subprocess

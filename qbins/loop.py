@@ -31,7 +31,7 @@ from qbins.buffer import ReplayBuffer
 from qbins.config import Config, check_device_available
 from qbins.envs import dims, make_env
 from qbins.errors import QbinsError
-from qbins.evaluation import code_version, cpu_model, loss_stability, q_accuracy, run_episodes
+from qbins.evaluation import code_version, cpu_flags, cpu_model, loss_stability, q_accuracy, run_episodes
 from qbins.fastpath import ThreadShare, decide_compile
 from qbins.functional.categorical import auto_support
 
@@ -664,6 +664,7 @@ def summarise(cfg: Config, state: LoopState, clock: _Clock, agent, eval_env) -> 
         **quality,
         "torch_version": torch.__version__,
         "cpu": cpu_model(),
+        "cpu_flags": cpu_flags(),
         "qbins_version": code_version(),
         "torch_threads": torch.get_num_threads(),
     }

@@ -294,3 +294,63 @@ def test_table2_fills_keys_older_runs_lack_and_blanks_categorical_fields_of_othe
     t = table2(load_study(tmp_path)).set_index("label")
     assert t.loc["ce", ["num_atoms", "loss", "target", "episodes"]].tolist() == [51, "ce", "c51", 0]
     assert t.loc["sac", ["num_atoms", "loss", "target"]].tolist() == ["-", "-", "-"]
+
+
+def test_times_are_compared_only_between_runs_timed_on_one_cpu():
+    from types import SimpleNamespace
+
+    from qbins.analysis.claims import Claim, evaluate
+
+    claim = Claim("A is 50% cheaper", "t", "m", "reduction", dict(metric="s_per_step", a="ce", b="sac", lo=40.0))
+    # ce: 3 runs on X at 1 s/step, 2 on Y at 100 s/step; sac: 3 runs on X at 2 s/step
+    runs = pd.DataFrame(
+        {
+            "env": "Pendulum-v1",
+            "label": ["ce"] * 5 + ["sac"] * 3,
+            "seed": [1, 2, 3, 4, 5, 1, 2, 3],
+            "cpu": ["X", "X", "X", "Y", "Y", "X", "X", "X"],
+            "s_per_step": [1.0, 1.0, 1.0, 100.0, 100.0, 2.0, 2.0, 2.0],
+        }
+    )
+    row = evaluate(SimpleNamespace(runs=runs), [claim]).iloc[0]
+    assert row.measured == "Pendulum-v1: 50.0% less" and row.verdict == "reproduced"
+    assert row.note == "Pendulum-v1: 2 run(s) timed on another CPU than X left out"
+    # no CPU in common: not compared; a run without a recorded CPU counts as its own machine
+    apart = runs.assign(cpu=["Y"] * 5 + [np.nan] * 3)
+    row = evaluate(SimpleNamespace(runs=apart), [claim]).iloc[0]
+    assert row.verdict == "not measurable at this scale" and row.measured == "-"
+    assert row.note == "Pendulum-v1: timed on different CPUs (ce on Y, sac on unrecorded), not compared"
+    # returns and parameter counts are not times: every run counts
+    params = Claim("fewer", "t", "m", "reduction", dict(metric="params", a="ce", b="sac", lo=0.0, unit="fewer"))
+    row = evaluate(SimpleNamespace(runs=apart.assign(params=[1.0] * 5 + [4.0] * 3)), [params]).iloc[0]
+    assert row.measured == "Pendulum-v1: 75.0% fewer" and row.note == ""
+
+
+def test_a_claim_the_study_cannot_measure_is_judged_on_an_also_study(tmp_path, capsys):
+    from qbins.cli import main
+
+    fabricate(tmp_path / "main", ["ce", "sac"])
+    fabricate(tmp_path / "losses", ["ce", "sac"])  # sac's rows stand in for a loss variant of ce
+    r = pd.read_csv(tmp_path / "losses" / "results.csv")
+    r.loc[r.label == "sac", "label"] = "ce_hellinger"
+    r.loc[r.label == "ce_hellinger", "learn_steps_per_s"] = 250.0 / 1.2  # 20% more time per step than ce
+    for d in (tmp_path / "losses" / "Pendulum-v1").glob("sac"):
+        d.rename(d.parent / "ce_hellinger")
+    r["path"] = r.path.str.replace("/sac/", "/ce_hellinger/")
+    r.to_csv(tmp_path / "losses" / "results.csv", index=False)
+    hel = "Hellinger adds ~20% training time over CE/KL"
+    alone = claims(load_study(tmp_path / "main")).set_index("claim").loc[hel]
+    assert alone.verdict == "not measurable at this scale"
+    both = claims(load_study(tmp_path / "main"), (load_study(tmp_path / "losses"),)).set_index("claim")
+    assert both.loc[hel].measured == "Pendulum-v1: +20.0%" and both.loc[hel].verdict == "reproduced"
+    assert both.loc[hel].note.startswith(f"measured in the study {tmp_path / 'losses'}")
+    # claims the main study measures stay its own
+    step = "CE needs 40-60% less training time than SAC (per step)"
+    assert both.loc[step].note == "" and both.loc[step].measured == "Pendulum-v1: 60.0% less"
+    args = ["report", str(tmp_path / "main"), "--also", str(tmp_path / "losses"), "--out", str(tmp_path / "r")]
+    assert main(args) == 0
+    table = pd.read_csv(tmp_path / "r" / "tables" / "claims.csv").set_index("claim")
+    assert table.loc[hel].verdict == "reproduced"
+    assert f"--also {tmp_path / 'losses'}" in (tmp_path / "r" / "report.md").read_text()
+    assert main(["report", str(tmp_path / "main"), "--also", str(tmp_path / "nowhere")]) == 2
+    assert f"study directory {str(tmp_path / 'nowhere')!r} does not exist" in capsys.readouterr().err

@@ -53,28 +53,77 @@ def _envs(study, *labels) -> list[str]:
     return [e for e in dict.fromkeys(study.runs.env) if all(len(_runs(study, lab, e)) for lab in labels)]
 
 
+TIME_METRICS = frozenset({"s_per_step", "train_time_per_episode_s"})
+
+
+def _machine(runs: pd.DataFrame) -> pd.Series:
+    """The CPU each run was timed on (``cpu`` in its summary; "unrecorded" where it has none)."""
+    if "cpu" not in runs:
+        return pd.Series("unrecorded", index=runs.index)
+    return runs.cpu.where(runs.cpu.notna(), "unrecorded").astype(str)
+
+
+def _pair(study, metric: str, a: str, b: str, env: str) -> tuple[float, float, str]:
+    """Means of ``metric`` for a and b on ``env``. A time is compared only between runs timed on one CPU:
+    the CPU that most of a's and b's runs share; runs timed elsewhere are left out (and said so), and
+    with no CPU in common the pair is not compared (nan)."""
+    ra, rb = _runs(study, a, env), _runs(study, b, env)
+    if metric not in TIME_METRICS:
+        return float(ra[metric].mean()), float(rb[metric].mean()), ""
+    ma, mb = _machine(ra), _machine(rb)
+    shared = set(ma) & set(mb)
+    if not shared:
+        cpus = f"{a} on {', '.join(sorted(set(ma)))}, {b} on {', '.join(sorted(set(mb)))}"
+        return float("nan"), float("nan"), f"{env}: timed on different CPUs ({cpus}), not compared"
+    cpu = max(sorted(shared), key=lambda c: int((ma == c).sum() + (mb == c).sum()))
+    left = int((ma != cpu).sum() + (mb != cpu).sum())
+    note = f"{env}: {left} run(s) timed on another CPU than {cpu} left out" if left else ""
+    return float(ra[ma == cpu][metric].mean()), float(rb[mb == cpu][metric].mean()), note
+
+
+def _pairs(study, metric: str, a: str, b: str) -> tuple[dict[str, tuple[float, float]], list[str], list[str]]:
+    """``_pair`` on every task where a and b both ran: {env: (mean_a, mean_b)} of the compared
+    tasks, every task where both ran, and the notes."""
+    envs, vals, notes = _envs(study, a, b), {}, []
+    for e in envs:
+        va, vb, note = _pair(study, metric, a, b, e)
+        notes += [note] if note else []
+        if np.isfinite(va) and np.isfinite(vb):
+            vals[e] = (va, vb)
+    return vals, envs, notes
+
+
 # --- rules ------------------------------------------------------------------------------------
 def reduction(study, metric: str, a: str, b: str, lo: float, hi: float | None = None, unit: str = "less"):
-    """100 (1 - mean_a / mean_b) per task where both ran; reproduced when every task's value is in [lo, hi]."""
-    (a, note), envs = _label(study, a), None
-    envs = _envs(study, a, b)
-    if not envs or metric not in study.runs:
+    """100 (1 - mean_a / mean_b) per task where both ran; reproduced when every task's value is in [lo, hi].
+    Times are compared per task between runs timed on one CPU (``_pair``)."""
+    a, note = _label(study, a)
+    if metric not in study.runs:
+        return "-", NM, _envs(study, a, b), note
+    means, envs, notes = _pairs(study, metric, a, b)
+    note = "; ".join(x for x in (note, *notes) if x)
+    if not means:
         return "-", NM, envs, note
-    vals = {e: 100 * (1 - _mean(study, metric, a, e) / _mean(study, metric, b, e)) for e in envs}
+    vals = {e: 100 * (1 - va / vb) for e, (va, vb) in means.items()}
     ok = all(np.isfinite(v) and v >= lo and (hi is None or v <= hi) for v in vals.values())
     text = "; ".join(f"{e}: {v:.1f}% {unit}" for e, v in vals.items())
     return text, "reproduced" if ok else "not reproduced", envs, note
 
 
 def increase(study, metric: str, a: str, b: str, claimed: float):
-    """100 (mean_a / mean_b - 1) per task; reproduced when within +-50% of the ``claimed`` increase."""
-    envs = _envs(study, a, b)
-    if not envs or metric not in study.runs:
-        return "-", NM, envs, f"needs runs labelled {a} and {b} (qbins study --study losses)"
-    vals = {e: 100 * (_mean(study, metric, a, e) / _mean(study, metric, b, e) - 1) for e in envs}
+    """100 (mean_a / mean_b - 1) per task; reproduced when within +-50% of the ``claimed`` increase.
+    Times are compared per task between runs timed on one CPU (``_pair``)."""
+    need = f"needs runs labelled {a} and {b} (qbins study --study losses)"
+    if metric not in study.runs:
+        return "-", NM, _envs(study, a, b), need
+    means, envs, notes = _pairs(study, metric, a, b)
+    if not means:
+        return "-", NM, envs, "; ".join(notes) or need
+    vals = {e: 100 * (va / vb - 1) for e, (va, vb) in means.items()}
     ok = all(0.5 * claimed <= v <= 1.5 * claimed for v in vals.values())
     text = "; ".join(f"{e}: {v:+.1f}%" for e, v in vals.items())
-    return text, "reproduced" if ok else "not reproduced", envs, "reproduced when within +-50% of the claimed increase"
+    notes.insert(0, "reproduced when within +-50% of the claimed increase")
+    return text, "reproduced" if ok else "not reproduced", envs, "; ".join(notes)
 
 
 def not_comparable(study, metric: str, a: str, b: str, why: str):
@@ -392,18 +441,33 @@ CLAIMS: list[Claim] = [
 ]
 
 
-def evaluate(study, claims: list[Claim] = CLAIMS, scale: Callable[[Any, list[str] | None], str] | None = None):
-    """The claims table: claim, source, what it measures, measured value, scale, verdict, note."""
+def evaluate(
+    study,
+    claims: list[Claim] = CLAIMS,
+    scale: Callable[[Any, list[str] | None], str] | None = None,
+    others: tuple = (),
+):
+    """The claims table: claim, source, what it measures, measured value, scale, verdict, note.
+
+    ``others``: further studies (e.g. one made on another machine for the loss-cost claims); a claim
+    that ``study`` cannot measure is judged on the first of them that can, and its note says which."""
     rows = []
     for c in claims:
         measured, verdict, envs, note = RULES[c.rule](study, **c.params)
+        judged_on = study
+        for other in others if verdict == NM else ():
+            got = RULES[c.rule](other, **c.params)
+            if got[1] != NM:
+                (measured, verdict, envs, note), judged_on = got, other
+                note = "; ".join(x for x in (f"measured in the study {other.path}", note) if x)
+                break
         rows.append(
             {
                 "claim": c.text,
                 "source": c.source,
                 "measures": c.measures,
                 "measured": measured,
-                "scale": scale(study, envs) if scale else "",
+                "scale": scale(judged_on, envs) if scale else "",
                 "verdict": verdict,
                 "note": note,
             }

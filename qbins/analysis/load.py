@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-from dataclasses import MISSING, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-from qbins.config import Config
+from qbins.config import config_defaults
 from qbins.errors import QbinsError
 
 
@@ -31,7 +31,7 @@ def load_study(path: str | Path) -> Study:
     if ok.empty:
         raise QbinsError(f"study {str(path)!r} has no finished runs")
     # a key added to qbins after a run was made counts as its default (as the study's resume check does)
-    defaults = {f.name: f.default for f in fields(Config) if f.default is not MISSING}
+    defaults = config_defaults()
     configs, metrics = [], []
     for row in ok.itertuples():
         run_dir = path / row.path

@@ -147,18 +147,22 @@ def add_derived(study: Study) -> Study:
     return study
 
 
-def claims(study: Study) -> pd.DataFrame:
-    """Every quantitative claim of the paper (``qbins.analysis.claims.CLAIMS``) with our verdict."""
-    return claims_mod.evaluate(add_derived(study), scale=_scale)
+def claims(study: Study, also: tuple[Study, ...] = ()) -> pd.DataFrame:
+    """Every quantitative claim of the paper (``qbins.analysis.claims.CLAIMS``) with our verdict; a
+    claim ``study`` cannot measure is judged on the first study of ``also`` that can."""
+    return claims_mod.evaluate(add_derived(study), scale=_scale, others=tuple(add_derived(s) for s in also))
 
 
 def time_per_step(study: Study) -> pd.DataFrame:
-    """Milliseconds per training step and per learning episode, with each agent's ratio to SAC."""
-    r = study.runs
-    t = r.groupby(["env", "label"], sort=False)[["s_per_step", "train_time_per_episode_s"]].mean().reset_index()
+    """Milliseconds per training step and per learning episode, per task, agent and the CPU the runs
+    were timed on, with each agent's ratio to SAC's runs on the same task and CPU."""
+    r = study.runs.assign(cpu=claims_mod._machine(study.runs))
+    g = r.groupby(["env", "label", "cpu"], sort=False)
+    t = g[["s_per_step", "train_time_per_episode_s"]].mean().reset_index()
+    t.insert(3, "runs", g.seed.count().to_numpy())
     t["ms_per_step"] = 1000 * t.pop("s_per_step")
-    sac = t[t.label == "sac"].set_index("env").ms_per_step
-    t["step_time_vs_sac"] = t.ms_per_step / t.env.map(sac)
+    sac = t[t.label == "sac"].set_index(["env", "cpu"]).ms_per_step
+    t["step_time_vs_sac"] = t.ms_per_step / pd.Series(list(zip(t.env, t.cpu)), index=t.index).map(sac)
     return t.rename(columns={"train_time_per_episode_s": "s_per_episode"})
 
 
@@ -339,18 +343,37 @@ def _settings_text(study: Study) -> str:
     return "Speed settings (from the runs' summaries and configs): " + "; ".join(parts) + "."
 
 
+def _machines_text(study: Study, extra: tuple[Study, ...] = ()) -> str:
+    """The CPUs the runs were timed on, counted, and how times are compared."""
+
+    def counts(st: Study) -> str:
+        c = claims_mod._machine(st.runs).value_counts()
+        return ", ".join(f"{k} ({n} runs)" for k, n in c.items())
+
+    text = f"CPUs the runs trained on (from their summaries): {counts(study)}"
+    text += "".join(f"; in {s.path}: {counts(s)}" for s in extra)
+    return text + (
+        ". A time is compared only between runs timed on one CPU: per task, the CPU most of the two agents' "
+        "runs share; runs timed on another are left out of that comparison (the claims' notes say so)."
+    )
+
+
 def make_report(
     study_dir: str | Path,
     out: str | Path,
     markdown_copy: str | Path | None = None,
     title: str = "qbins reproduction report: Kim 2025, classification critics",
+    also: tuple[str | Path, ...] = (),
 ) -> Path:
     """Write the report of ``study_dir`` to ``out``; returns the path of report.md.
 
     ``markdown_copy``: also write the Markdown there, with figure links relative to it
-    (how ``docs/reproduction.md`` is made).
+    (how ``docs/reproduction.md`` is made). ``also``: further study directories; a claim that
+    ``study_dir`` cannot measure is judged on the first of them that can (e.g. the loss-cost claims on
+    a study that timed ce and its loss variants on one machine); their runs appear nowhere else.
     """
     study = add_derived(load_study(study_dir))
+    extra = tuple(add_derived(load_study(p)) for p in also)
     out = Path(out)
     figdir, tabdir = out / "figures", out / "tables"
     tabdir.mkdir(parents=True, exist_ok=True)
@@ -360,7 +383,7 @@ def make_report(
         "table3_comparison": table3(study),
         "final_return": final_returns(study),
         "statistical_tests": tests_table(study),
-        "claims": claims(study),
+        "claims": claims(study, extra),
         "seed_accounting": seed_accounting(study),
         "time_per_step": time_per_step(study),
         "solved": solved_table(study),
@@ -436,7 +459,7 @@ def make_report(
     if len(study.failed):
         cols = [c for c in ("run", "failure", "error") if c in study.failed.columns]
         blocks += [Block("h2", "Failed runs"), Block("table", study.failed[cols])]
-    cmd = "qbins report " + str(study.path)
+    cmd = "qbins report " + str(study.path) + "".join(f" --also {s.path}" for s in extra)
     blocks += [
         Block("h2", "How this was run"),
         Block(
@@ -446,17 +469,7 @@ def make_report(
         ),
         Block("p", _budget_text(study)),
         Block("p", _settings_text(study)),
-        Block(
-            "p",
-            "CPUs the runs trained on (from their summaries): "
-            + (", ".join(sorted(set(study.runs.cpu.dropna().astype(str)))) if "cpu" in study.runs else "")
-            + (
-                f"; {int(study.runs.cpu.isna().sum())} runs predate the record"
-                if "cpu" in study.runs
-                else "not recorded"
-            )
-            + ". Times are compared only between runs of one study on one machine type.",
-        ),
+        Block("p", _machines_text(study, extra)),
         Block("p", "Study runs: see study.json in the study directory (one entry per run, with overrides)."),
     ]
 

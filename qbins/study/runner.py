@@ -27,7 +27,7 @@ import threading
 import time
 import traceback
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from multiprocessing.connection import wait as mp_wait
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ from typing import Any
 import pandas as pd
 
 from qbins import io
+from qbins.config import config_defaults
 from qbins.errors import QbinsError
 from qbins.study.grid import RunSpec
 
@@ -76,7 +77,7 @@ def effective_config(spec: RunSpec):
 def config_difference(stored: dict[str, Any], wanted) -> tuple[str, Any, Any] | None:
     """First (key, stored value, wanted value) where a stored config.json differs from ``wanted``;
     None when they agree. A key missing from ``stored`` (added to qbins later) counts as its default."""
-    defaults = {f.name: f.default for f in fields(type(wanted))}
+    defaults = config_defaults()
     want = _normal(wanted.to_dict())
     for key, value in want.items():
         have = _normal(stored[key]) if key in stored else _normal(defaults[key])
