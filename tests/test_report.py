@@ -354,3 +354,28 @@ def test_a_claim_the_study_cannot_measure_is_judged_on_an_also_study(tmp_path, c
     assert f"--also {tmp_path / 'losses'}" in (tmp_path / "r" / "report.md").read_text()
     assert main(["report", str(tmp_path / "main"), "--also", str(tmp_path / "nowhere")]) == 2
     assert f"study directory {str(tmp_path / 'nowhere')!r} does not exist" in capsys.readouterr().err
+
+
+def test_signed_rank_test_against_scipy_and_the_equal_rule():
+    from types import SimpleNamespace
+
+    from qbins.analysis.claims import Claim, evaluate
+
+    a, b = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]), np.array([0.0, 2.5, 1.0, 1.0, 0.0, 6.0])
+    t = stats.signed_rank_test(a, b)  # d = 1, -0.5, 2, 3, 5, 0: zero dropped, ranks 2, 1, 3, 4, 5
+    ref = sps.wilcoxon([1.0, -0.5, 2.0, 3.0, 5.0])
+    assert t["n"] == 6 and np.isclose(t["p"], ref.pvalue) and np.isclose(t["t"], ref.statistic)
+    assert np.isclose(t["effect"], (14 - 1) / 15)
+    assert stats.signed_rank_test(a, a)["reason"] == "identical values in every pair"
+    claim = Claim("differ", "t", "m", "equal", dict(a="ce", b="kl"))
+    runs = pd.DataFrame({"env": "E", "label": ["ce"] * 6 + ["kl"] * 6, "seed": [*range(1, 7)] * 2})
+    # float drift: one large and five small differences of both signs are not a difference of methods
+    drift = runs.assign(eval_return_mean=[*a, *(a + [11.4, -0.3, 0.4, -0.7, -0.9, 1.6])])
+    row = evaluate(SimpleNamespace(runs=drift), [claim]).iloc[0]
+    assert row.verdict == "not reproduced" and row.measured.startswith("max |return(ce) - return(kl)| over 6")
+    same = runs.assign(eval_return_mean=[*a, *a])
+    assert evaluate(SimpleNamespace(runs=same), [claim]).iloc[0].verdict == "not reproduced"
+    apart = runs.assign(eval_return_mean=[*a, *(a + 50 + np.arange(6))])  # kl always higher
+    assert evaluate(SimpleNamespace(runs=apart), [claim]).iloc[0].verdict == "reproduced"  # exact p = 2/64
+    few = runs[runs.seed <= 3].assign(eval_return_mean=[*a[:3], *(a[:3] + 50)])
+    assert evaluate(SimpleNamespace(runs=few), [claim]).iloc[0].verdict == "not measurable at this scale"

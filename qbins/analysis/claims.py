@@ -209,18 +209,29 @@ def q_mae_vs_best(study, a: str, env: str, baselines: tuple[str, ...], min_reduc
     )
 
 
-def equal(study, a: str, b: str, tol: float = 1.0):
-    """Do two agents give the same final return seed for seed?"""
+def equal(study, a: str, b: str, alpha: float = 0.05):
+    """Do two agents give different final returns, run for run (same task, same seed)? Wilcoxon
+    signed-rank test over every paired run, pooled over tasks (rank-based, so return scales mix);
+    reproduced when significant at ``alpha``. A maximum difference alone is no evidence: runs with the
+    same gradients still drift apart through float rounding (more on long tasks and across CPUs)."""
     ra, rb = (study.runs[study.runs.label == x].set_index(["env", "seed"]).eval_return_mean for x in (a, b))
     common = ra.index.intersection(rb.index)
     if not len(common):
         return "-", NM, None, ""
     diff = float((ra.loc[common] - rb.loc[common]).abs().max())
+    t = stats.signed_rank_test(ra.loc[common], rb.loc[common])
+    call = stats.verdict_text(t, alpha)
+    test = f"signed-rank p={t['p']:.3g}, r={t['effect']:.2f}" if not t["reason"] else str(t["reason"])
+    if t["reason"].startswith("identical"):
+        verdict = "not reproduced"
+    else:
+        verdict = NM if call.startswith("not called") else ("reproduced" if call == "yes" else "not reproduced")
     return (
-        f"max |return({a}) - return({b})| over {len(common)} paired runs: {diff:.3g}",
-        "reproduced" if diff >= tol else "not reproduced",
+        f"max |return({a}) - return({b})| over {len(common)} paired runs: {diff:.3g}; {test}",
+        verdict,
         sorted({e for e, _ in common}),
-        "identical gradients (tested): the same seed trains the same up to float noise",
+        "identical gradients (tested): the same seed trains the same up to float rounding, which long runs "
+        "and different CPUs amplify",
     )
 
 

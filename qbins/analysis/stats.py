@@ -70,6 +70,24 @@ def paired_test(a, b) -> dict[str, float | str]:
     return {"n": int(d.size), "t": float(t), "p": float(p), "effect": float(d.mean() / d.std(ddof=1)), "reason": ""}
 
 
+def signed_rank_test(a, b) -> dict[str, float | str]:
+    """Wilcoxon signed-rank test of paired values (zero differences dropped, Wilcoxon's convention);
+    effect size: the matched-pairs rank-biserial correlation (W+ - W-) / (W+ + W-). Rank-based, so
+    pairs from tasks of different return scales can be pooled. ``n`` counts every pair."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = a - b
+    if not np.all(np.isfinite(d)):
+        return _untestable(int(d.size), f"{int((~np.isfinite(d)).sum())} pair(s) with a non-finite value")
+    nz = d[d != 0]
+    if nz.size == 0:
+        return _untestable(int(d.size), "identical values in every pair")
+    ranks = stats.rankdata(np.abs(nz))
+    w_plus, w_minus = float(ranks[nz > 0].sum()), float(ranks[nz < 0].sum())
+    res = stats.wilcoxon(nz)
+    effect = (w_plus - w_minus) / (w_plus + w_minus)
+    return {"n": int(d.size), "t": float(res.statistic), "p": float(res.pvalue), "effect": effect, "reason": ""}
+
+
 def welch_test(a, b) -> dict[str, float | str]:
     """Welch's t-test; effect size Cohen's d with the pooled (average-variance) sd."""
     a, b = np.asarray(a, float), np.asarray(b, float)
