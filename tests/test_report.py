@@ -280,6 +280,13 @@ def test_best_rule_tests_the_claimed_winner_against_the_best():
     assert row.note.startswith("sac vs ctd4, paired: t=31.62, p=") and row.note.endswith("(significant at 0.05)")
     won = runs.assign(eval_return_mean=ctd4 + sac)
     assert evaluate(SimpleNamespace(runs=won), [claim]).iloc[0].tolist()[-2:] == ["reproduced", ""]
+    # kl's two seeds beside ce's five do not make a CTD4 claim unmeasurable (kl is judged on ce's runs)
+    ce = runs[runs.label == "ctd4"].assign(label="ce")  # 0-4, below ctd4's 10-14
+    kl = ce[ce.seed <= 2].assign(label="kl", eval_return_mean=99.0)
+    row = evaluate(SimpleNamespace(runs=pd.concat([won, ce, kl])), [claim]).iloc[0]
+    assert row.verdict == "reproduced" and "kl" not in row.measured
+    alone = evaluate(SimpleNamespace(runs=pd.concat([won, kl])), [claim]).iloc[0]  # no ce: kl's 2 seeds count
+    assert alone.verdict == "not measurable at this scale"
 
 
 def test_table2_fills_keys_older_runs_lack_and_blanks_categorical_fields_of_other_critics(tmp_path):

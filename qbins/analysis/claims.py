@@ -145,9 +145,12 @@ def absolute(study, metric: str, a: str, lo: float, hi: float, note: str = "", e
 
 
 def best(study, env: str, winners: tuple[str, ...], min_seeds: int = stats.MIN_SEEDS_FOR_SIGNIFICANCE):
+    """The claimed ``winners`` have the highest mean final return on ``env``; when they do not, the best
+    is tested against the best claimed winner (paired t-test over seeds). kl stands aside wherever ce
+    ran (it is judged on ce's runs), so its few seeds block no call."""
     r = study.runs[study.runs.env == env]
-    if "kl" in winners and (r.label == "ce").any():
-        r = r[r.label != "kl"]  # kl is judged on ce's runs: its few seeds do not block the call
+    if (r.label == "ce").any():
+        r = r[r.label != "kl"]
     if r.empty or r.groupby("label").seed.nunique().min() < min_seeds:
         return "-", NM, [env], f"needs {env} with >= {min_seeds} seeds per agent"
     means = r.groupby("label").eval_return_mean.mean()

@@ -416,8 +416,9 @@ def make_report(
             "table",
             tables["time_per_step"],
             "ms per training step after the warm-up (evaluation and compilation excluded) and s per learning "
-            "episode, means over seeds; claims about training time are judged per step, since episode length "
-            "depends on the policy on every task but Pendulum",
+            "episode, means over the seeds timed on each CPU, with the ratio to SAC's runs on the same task and "
+            "CPU; claims about training time are judged per step, since episode length depends on the policy on "
+            "every task but Pendulum",
         ),
         Block("h2", "Table 3: comparison"),
         Block("table", tables["table3_comparison"], "means over seeds"),
