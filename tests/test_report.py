@@ -133,7 +133,15 @@ def test_scale_gives_the_range_of_seeds_when_agents_differ(tmp_path):
     results = pd.concat([pd.read_csv(tmp_path / d / "results.csv") for d in ("a", "b")])
     results.to_csv(tmp_path / "b" / "results.csv", index=False)
     scale = claims(load_study(tmp_path / "b")).scale.iloc[0]
-    assert scale.startswith("1 task(s), 2-5 seeds, "), scale
+    assert scale.startswith("1 task(s), 2-5 seeds (sac 2), "), scale
+
+
+def test_markdown_escapes_a_pipe_inside_a_cell(tmp_path):
+    from qbins.analysis.report import Block, to_markdown
+
+    df = pd.DataFrame({"claim": ["max |loss| is small"], "verdict": ["reproduced"]})
+    row = to_markdown([Block("table", df)], tmp_path).splitlines()[2]
+    assert row == "| max \\|loss\\| is small | reproduced |"
 
 
 def test_report_files_on_a_fabricated_study(tmp_path):

@@ -70,6 +70,11 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _cell(v: Any) -> str:
+    """A Markdown table cell: a '|' in the text (e.g. "max |loss|") would end the cell, so it is escaped."""
+    return _fmt(v).replace("|", "\\|").replace("\n", " ")
+
+
 def to_markdown(blocks: list[Block], base: Path) -> str:
     lines = []
     for b in blocks:
@@ -79,9 +84,9 @@ def to_markdown(blocks: list[Block], base: Path) -> str:
             lines += [b.content, ""]
         elif b.kind == "table":
             df: pd.DataFrame = b.content
-            lines.append("| " + " | ".join(map(str, df.columns)) + " |")
+            lines.append("| " + " | ".join(_cell(c) for c in df.columns) + " |")
             lines.append("|" + "---|" * len(df.columns))
-            lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in df.itertuples(index=False)]
+            lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
             lines += ["", f"*{b.caption}*" if b.caption else "", ""]
         elif b.kind == "figure":
             lines += [f"![{b.caption}]({Path(b.content).relative_to(base).as_posix()})", ""]
@@ -285,14 +290,17 @@ def _scale(study: Study, envs=None) -> str:
     if r.empty:
         return "-"
     per = r.groupby(["env", "label"]).seed.nunique()  # seeds per (task, agent)
-    seeds = f"{per.min()}" if per.min() == per.max() else f"{per.min()}-{per.max()}"
+    seeds = (f"{per.min()}" if per.min() == per.max() else f"{per.min()}-{per.max()}") + " seeds"
+    if per.min() != per.max():  # name the agents with fewer seeds than the most
+        few = per[per < per.max()].groupby(level="label").agg(["min", "max"])
+        seeds += " (" + ", ".join(f"{k} {a}" + (f"-{b}" if b != a else "") for k, (a, b) in few.iterrows()) + ")"
     c = study.configs if envs is None else study.configs[study.configs.env.isin(envs)]
     eps = sorted({int(e) for e in c.get("episodes", pd.Series(dtype=float)).fillna(0)} - {0})
     if eps:
         budget = f"{'/'.join(map(str, eps))} episodes ({_steps_text(r.total_steps)} steps)"
     else:
         budget = f"{_steps_text(r.total_steps)} steps"
-    return f"{r.env.nunique()} task(s), {seeds} seeds, {budget}"
+    return f"{r.env.nunique()} task(s), {seeds}, {budget}"
 
 
 # --- the report -------------------------------------------------------------------------------
