@@ -25,7 +25,7 @@ from qbins.analysis import claims as claims_mod
 from qbins.analysis import stats
 from qbins.analysis.figures import colours, task_figures
 from qbins.analysis.load import Study, load_study
-from qbins.evaluation import volatility
+from qbins.evaluation import cpu_model, volatility
 
 CLASSIFIERS = ("ce", "kl", "ce_plus", "hlgauss")
 BASELINES = ("sac", "td3", "ctd4")
@@ -473,7 +473,7 @@ def make_report(
         Block("h2", "How this was run"),
         Block(
             "p",
-            f"Versions: {_versions()}. Machine: {platform.platform()}, {platform.processor() or 'cpu'}, "
+            f"Versions: {_versions()}. Report made on: {platform.platform()}, {cpu_model()}, "
             f"{os.cpu_count()} cores. Report command: {cmd} --out {out}.",
         ),
         Block("p", _budget_text(study)),
