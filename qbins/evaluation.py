@@ -96,15 +96,23 @@ def loss_stability(values, name: str) -> dict[str, float]:
     return {f"{name}_volatility": volatility(x), f"{name}_max_abs": float(np.abs(x).max()) if x.size else float("nan")}
 
 
-def cpu_model() -> str:
-    """The CPU's model name (Linux /proc/cpuinfo; platform.processor() elsewhere)."""
+def _cpuinfo(key: str) -> str | None:
+    """The value of the first ``key`` line of Linux's /proc/cpuinfo; None where there is none."""
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
-                if line.startswith("model name"):
+                if line.split(":", 1)[0].strip() == key:
                     return line.split(":", 1)[1].strip()
     except OSError:
         pass
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; platform.processor() elsewhere)."""
+    model = _cpuinfo("model name")
+    if model is not None:
+        return model
     import platform
 
     return platform.processor() or "unknown"
@@ -113,16 +121,8 @@ def cpu_model() -> str:
 def cpu_flags() -> str:
     """The CPU features that set matmul speed (AVX2, AVX-512, AVX512-BF16, AMX), space-separated; two
     CPUs with one model name (e.g. "AMD EPYC") can differ in them. Empty off Linux."""
-    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    have = set(line.split(":", 1)[1].split())
-                    return " ".join(f for f in wanted if f in have)
-    except OSError:
-        pass
-    return ""
+    have = set((_cpuinfo("flags") or "").split())
+    return " ".join(f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16") if f in have)
 
 
 def code_version() -> str:

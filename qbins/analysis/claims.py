@@ -67,9 +67,9 @@ def _pair(study, metric: str, a: str, b: str, env: str) -> tuple[float, float, s
     """Means of ``metric`` for a and b on ``env``. A time is compared only between runs timed on one CPU:
     the CPU that most of a's and b's runs share; runs timed elsewhere are left out (and said so), and
     with no CPU in common the pair is not compared (nan)."""
-    ra, rb = _runs(study, a, env), _runs(study, b, env)
     if metric not in TIME_METRICS:
-        return float(ra[metric].mean()), float(rb[metric].mean()), ""
+        return _mean(study, metric, a, env), _mean(study, metric, b, env), ""
+    ra, rb = _runs(study, a, env), _runs(study, b, env)
     ma, mb = _machine(ra), _machine(rb)
     shared = set(ma) & set(mb)
     if not shared:
@@ -225,10 +225,12 @@ def equal(study, a: str, b: str, alpha: float = 0.05):
     t = stats.signed_rank_test(ra.loc[common], rb.loc[common])
     call = stats.verdict_text(t, alpha)
     test = f"signed-rank p={t['p']:.3g}, r={t['effect']:.2f}" if not t["reason"] else str(t["reason"])
-    if t["reason"].startswith("identical"):
+    if call == "yes":
+        verdict = "reproduced"
+    elif call == "no" or t["reason"].startswith("identical"):  # identical in every pair: plainly no difference
         verdict = "not reproduced"
     else:
-        verdict = NM if call.startswith("not called") else ("reproduced" if call == "yes" else "not reproduced")
+        verdict = NM
     return (
         f"max |return({a}) - return({b})| over {len(common)} paired runs: {diff:.3g}; {test}",
         verdict,

@@ -166,8 +166,8 @@ def time_per_step(study: Study) -> pd.DataFrame:
     t = g[["s_per_step", "train_time_per_episode_s"]].mean().reset_index()
     t.insert(3, "runs", g.seed.count().to_numpy())
     t["ms_per_step"] = 1000 * t.pop("s_per_step")
-    sac = t[t.label == "sac"].set_index(["env", "cpu"]).ms_per_step
-    t["step_time_vs_sac"] = t.ms_per_step / pd.Series(list(zip(t.env, t.cpu)), index=t.index).map(sac)
+    sac = t[t.label == "sac"].set_index(["env", "cpu"]).ms_per_step.rename("sac_ms")
+    t["step_time_vs_sac"] = t.ms_per_step / t.join(sac, on=["env", "cpu"]).sac_ms
     return t.rename(columns={"train_time_per_episode_s": "s_per_episode"})
 
 
