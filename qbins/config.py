@@ -12,10 +12,11 @@ import functools
 import json
 import math
 import typing
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args, get_origin
 
-from qbins.errors import QbinsError
+from qbins.errors import QbinsError, QbinsWarning
 
 LowerBound = Literal["none", "vmin", "episodic"]
 Exploration = Literal["gaussian", "ou"]
@@ -95,6 +96,11 @@ class Config:
     support: Support = _f(
         "fixed", "categorical support: fixed ([v_min, v_max]) or auto (set from the warm-up's returns; see README)"
     )
+    support_reach: float = _f(
+        0.0,
+        "support=auto: widen each side by at least N x the warm-up's largest |reward| / (1 - gamma) (0: by the "
+        "warm-up returns' own range only); tasks without a hand-set support get 4",
+    )
     alpha_lr: float = _f(3e-4, "SAC temperature learning rate")
     init_alpha: float = _f(1.0, "SAC initial temperature")
     target_entropy: float | None = _f(None, "SAC target entropy (None: -|A|)")
@@ -131,7 +137,7 @@ class Config:
         for name in ["actor_lr", "critic_lr", "alpha_lr", "init_alpha"]:
             if not getattr(self, name) > 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be > 0")
-        for name in ["exploration_noise", "target_noise", "noise_clip"]:
+        for name in ["exploration_noise", "target_noise", "noise_clip", "support_reach"]:
             if getattr(self, name) < 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if not self.hidden or any(h <= 0 for h in self.hidden):
@@ -311,6 +317,27 @@ PRESETS: dict[str, dict[str, Any]] = {
     "BipedalWalker-v3": dict(v_min=-100.0, v_max=400.0, steps=500_000, warmup_steps=10_000, eval_every=20_000),
 }
 
+# MuJoCo locomotion (Gymnasium's ``[mujoco]`` extra). The SAC and TD3 references' settings: lr 3e-4,
+# batch 256, gamma 0.99, tau 0.005, one update per env step (Haarnoja et al. 2018, Table 1;
+# Fujimoto et al. 2018, sec. 6.1 and the author's TD3 repository), 5,000 uniformly random warm-up
+# steps, a budget of 1M steps (the references' curves), evaluation every 5,000 steps (TD3's). No
+# V_min/V_max: returns range from hundreds below zero to ~12,000 and differ per task, so the
+# categorical critics take ``support=auto`` (see ``resolve``). v5 changed the tasks' models and
+# defaults (e.g. Ant's contact forces), so its ids are presets of their own with the same settings.
+MUJOCO_TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant")
+_MUJOCO = dict(
+    steps=1_000_000,
+    warmup_steps=5_000,
+    eval_every=5_000,
+    actor_lr=3e-4,
+    critic_lr=3e-4,
+    batch_size=256,
+    gamma=0.99,
+    tau=0.005,
+)
+MUJOCO_IDS = tuple(f"{t}-{v}" for t in MUJOCO_TASKS for v in ("v4", "v5"))
+PRESETS.update({env_id: dict(_MUJOCO) for env_id in MUJOCO_IDS})
+
 
 def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Config:
     """Config for ``agent`` on ``env``: defaults < agent defaults < task preset < ``overrides``."""
@@ -322,12 +349,40 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
     for key, chosen in (("agent", agent), ("env", env)):
         if key in (overrides or {}) and overrides[key] != chosen:
             raise QbinsError(f"{key}={overrides[key]!r} cannot be overridden: choose it with --{key} (here {chosen!r})")
+    user = dict(overrides or {})
     values: dict[str, Any] = {"agent": agent, "env": env}
     values.update(spec.defaults)
     values.update(PRESETS.get(env, {}))
-    values.update(overrides or {})
+    values.update(user)
     values["agent"], values["env"] = agent, canonical_env_id(values.get("env", env))
-    return Config.from_dict(values)
+    if spec.critic == "categorical" and "v_min" not in PRESETS.get(values["env"], {}):
+        # no hand-set support for this task: the automatic one, widened for unseen rewards (README "support")
+        if not {"support", "v_min", "v_max"} & user.keys() and values.get("warmup_steps", 1) > 0:
+            values["support"] = "auto"
+            values["support_reach"] = user.get("support_reach", AUTO_REACH)
+    cfg = Config.from_dict(values)
+    check_used(spec, cfg, user)
+    return cfg
+
+
+AUTO_REACH = 4.0  # support_reach of the tasks without a hand-set support (see auto_support)
+
+
+def check_used(spec, cfg: Config, user: dict[str, Any]) -> None:
+    """Refuse a user setting that cannot work with this agent; warn about one it ignores."""
+    from qbins.agents import users_of
+
+    for key, value in user.items():
+        if key in ("agent", "env") or spec.uses(key, cfg) or value == config_defaults().get(key, object()):
+            continue
+        who = users_of(key)
+        if key == "support" and value == "auto":
+            raise QbinsError(
+                f"support=auto is invalid for {spec.name}: only categorical critics have a support "
+                f"(agents {', '.join(who)})"
+            )
+        why = f"used by {', '.join(who)}" if not spec.uses(key) else "switched off by this config's other settings"
+        warnings.warn(f"{key}={value!r} is ignored by {spec.name} ({why})", QbinsWarning, stacklevel=3)
 
 
 def load_config(path: str) -> Config:

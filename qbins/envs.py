@@ -43,6 +43,13 @@ def check_env_id(env_id: str) -> None:
         ) from None
 
 
+def is_mujoco(env_id: str) -> bool:
+    """Whether ``env_id`` is one of Gymnasium's MuJoCo tasks (they need the ``[mujoco]`` extra)."""
+    spec = gym.registry.get(env_id)
+    entry = getattr(spec, "entry_point", "") if spec is not None else ""
+    return isinstance(entry, str) and entry.startswith("gymnasium.envs.mujoco")
+
+
 def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     """Make ``env_id`` with actions rescaled from [-1, 1] to its bounds; float32 observations."""
     env_id = canonical_env_id(env_id)
@@ -50,9 +57,10 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     try:
         env = gym.make(env_id)
     except (gym.error.Error, ImportError) as e:  # e.g. missing extra dependency
-        raise QbinsError(
-            f"cannot make env {env_id!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
-        ) from None
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if is_mujoco(env_id) and isinstance(e, gym.error.DependencyNotInstalled | ImportError):
+            reason = f"MuJoCo is not installed: pip install -e \".[mujoco]\" (or pip install \"gymnasium[mujoco]\")"
+        raise QbinsError(f"cannot make env {env_id!r}: {reason}") from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         env.close()

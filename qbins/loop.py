@@ -611,7 +611,7 @@ def set_auto_support(state: LoopState, agent, cfg: Config, step: int, reward: fl
     if ended:
         state.warmup_ends.append(step - 1)
     if step == cfg.warmup_steps:
-        lo, hi = auto_support(state.warmup_rewards, state.warmup_ends, cfg.gamma)
+        lo, hi = auto_support(state.warmup_rewards, state.warmup_ends, cfg.gamma, cfg.support_reach)
         agent.set_support(lo, hi)
         for name, value in (("support_v_min", lo), ("support_v_max", hi)):
             state.rows.append(

@@ -16,12 +16,46 @@ from qbins.errors import QbinsError
 from qbins.fastpath import decide_precision
 
 
+# Config keys that only one family of critic or actor reads (every other key is read by all agents).
+CATEGORICAL_KEYS = frozenset(
+    {"num_atoms", "v_max", "target", "loss", "hl_gauss_sigma", "twin_reduce", "critic_init", "critic_init_value",
+     "support", "support_reach"}
+)
+GAUSSIAN_KEYS = frozenset({"fusion"})
+DETERMINISTIC_KEYS = frozenset({"exploration", "exploration_noise", "policy_delay", "target_noise", "noise_clip"})
+SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy"})
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     name: str
     paper: str
     build: Callable[[Config, int, int], Agent]
     defaults: dict[str, Any] = field(default_factory=dict)
+    critic: str = "categorical"  # categorical, scalar or gaussian
+    actor: str = "deterministic"  # deterministic or sac
+
+    def uses(self, key: str, cfg: Config | None = None) -> bool:
+        """Whether this agent reads config ``key`` (given ``cfg``, also the keys one setting switches off)."""
+        own = {"categorical": CATEGORICAL_KEYS, "gaussian": GAUSSIAN_KEYS}.get(self.critic, frozenset())
+        own |= DETERMINISTIC_KEYS if self.actor == "deterministic" else SAC_KEYS
+        if key in (CATEGORICAL_KEYS | GAUSSIAN_KEYS | DETERMINISTIC_KEYS | SAC_KEYS) - own:
+            return False
+        if cfg is not None:
+            off = {
+                "twin_reduce": cfg.n_critics == 1,
+                "hl_gauss_sigma": cfg.target != "hl_gauss",
+                "critic_init_value": cfg.critic_init != "neutral",
+                "support_reach": cfg.support != "auto",
+                "noise_clip": cfg.target_noise == 0,
+            }
+            return not off.get(key, False)
+        return True
+
+
+def users_of(key: str) -> list[str]:
+    """The agents that read config ``key``."""
+    return [name for name, spec in AGENTS.items() if spec.uses(key)]
 
 
 def _classification(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
@@ -80,15 +114,18 @@ AGENTS: dict[str, AgentSpec] = {
         _classification,
         dict(loss="ce", **RECOMMENDED),
     ),
-    "sac": AgentSpec("sac", "Haarnoja et al. 2018 (SAC v2)", _sac, dict(n_critics=2, policy_delay=1, target_noise=0.0)),
-    "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", _td3, dict(n_critics=2, **_DELAYED)),
-    "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", _ctd4, dict(n_critics=3, **_DELAYED)),
+    "sac": AgentSpec(
+        "sac", "Haarnoja et al. 2018 (SAC v2)", _sac, dict(n_critics=2, policy_delay=1, target_noise=0.0), "scalar", "sac"
+    ),
+    "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", _td3, dict(n_critics=2, **_DELAYED), "scalar"),
+    "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", _ctd4, dict(n_critics=3, **_DELAYED), "gaussian"),
     # the CTD4 authors' own learning rates (actor 1e-4, critic 1e-3) instead of Table 2's 3e-4
     "ctd4_authors": AgentSpec(
         "ctd4_authors",
         "Valencia et al. 2024 (CTD4, authors' lrs)",
         _ctd4,
         dict(n_critics=3, actor_lr=1e-4, critic_lr=1e-3, **_DELAYED),
+        "gaussian",
     ),
 }
 

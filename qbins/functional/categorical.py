@@ -149,14 +149,18 @@ def wasserstein(logits: Tensor, target_probs: Tensor, support: Tensor) -> Tensor
     return dz * diff.abs().sum(-1)
 
 
-def auto_support(rewards, episode_ends, gamma: float) -> tuple[float, float]:
+def auto_support(rewards, episode_ends, gamma: float, reach: float = 0.0) -> tuple[float, float]:
     """The automatic support (qbins' rule; the paper leaves adaptive binning to future work).
 
     From the warm-up's transitions: G_t, the discounted return-to-go within each episode
     (``episode_ends``: indices of the last transition of each finished episode; the last, unfinished
     episode counts as it is); lo = min(min G, 0), hi = max(max G, 0), span = hi - lo; the support is
-    [lo - span, hi + span]: the returns of random play widened by their own range on each side
-    (room for a better policy's returns), always holding 0. Everything stays in the task's units.
+    [lo - w, hi + w] with w = max(span, reach * max_t |r_t| / (1 - gamma)): the returns of random
+    play widened on each side by their own range or, with ``reach`` > 0, by ``reach`` times the
+    value of the warm-up's largest reward held for ever (1 / (1 - gamma) steps), whichever is
+    larger. The second term is for tasks where a learned policy earns several times random play's
+    best reward per step (MuJoCo locomotion: random play's discounted returns reach ~100-180, a
+    trained policy's ~350-1,100). Always holds 0; everything stays in the task's units.
     """
     import numpy as np
     from scipy.signal import lfilter
@@ -168,4 +172,7 @@ def auto_support(rewards, episode_ends, gamma: float) -> tuple[float, float]:
     g = np.concatenate([lfilter([1.0], [1.0, -gamma], r[a:b][::-1])[::-1] for a, b in zip(bounds[:-1], bounds[1:])])
     lo, hi = min(float(g.min()), 0.0), max(float(g.max()), 0.0)
     span = max(hi - lo, 1e-3)
+    if reach > 0:
+        horizon = 1.0 / (1.0 - gamma) if gamma < 1 else float(r.size)
+        span = max(span, reach * float(np.abs(r).max()) * horizon)
     return lo - span, hi + span

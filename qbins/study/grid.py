@@ -38,6 +38,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         seeds=tuple(range(1, 31)),
         sets=dict(episodes=100, steps=200_000, warmup_steps=1_000, eval_every=5_000, test_episodes=100),
     ),
+    # MuJoCo at the budget the published curves score: 100k steps, deterministic evaluation every
+    # 10k steps over 10 episodes; the final return is the 10-episode test at 100k (the recommended
+    # agent against SAC first; td3, ce and Ant-v4 join with --agents / --envs).
+    "mujoco": dict(
+        envs=("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4"),
+        agents=("ce_plus", "sac"),
+        seeds=(1, 2, 3, 4, 5),
+        sets=dict(steps=100_000, eval_every=10_000, eval_episodes=10, test_episodes=10, q_episodes=5),
+    ),
     # RL Zoo's step budgets (the task presets: 20k / 50k / 500k / 500k steps), 30 seeds.
     "zoo": dict(envs=PAPER_TASKS, agents=ALL_AGENTS, seeds=tuple(range(1, 31)), sets=dict(test_episodes=100)),
 }
