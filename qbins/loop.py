@@ -529,8 +529,10 @@ def _update_step(active: list[_Member], members: list[_Member], population) -> N
     flags = {m.inputs[1] for m in ready}
     if len(flags) > 1:
         raise QbinsError("the population's seeds are out of step (their policy-delay phases differ)")
+    # The running seeds decide the actor flag; a stopped or finished seed's slice runs on a running
+    # seed's inputs (its results are discarded), never on its own stale ones.
     filler = ready[0].inputs
-    metrics = population([m.inputs if m.inputs is not None else filler for m in members])
+    metrics = population([m.inputs if m in ready else filler for m in members], flag=flags.pop())
     for i, m in enumerate(members):
         if m in ready:
             m.ep.add_update({k: v[i] for k, v in metrics.items()})

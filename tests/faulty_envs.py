@@ -14,6 +14,7 @@ import numpy as np
 
 AT_STEP = 150
 FAULT_SEED = 2
+SHORT_EPISODE = 50
 
 
 class Faulty(gym.Wrapper):
@@ -38,6 +39,8 @@ class Faulty(gym.Wrapper):
                 raise RuntimeError("simulated crash inside the env")
             elif self.fault == "sigkill":
                 os.kill(os.getpid(), signal.SIGKILL)
+        if self.armed and self.fault == "short" and self.steps % SHORT_EPISODE == 0:
+            truncated = True  # seed 2's episodes end every SHORT_EPISODE steps: it meets an episode budget first
         return obs, reward, terminated, truncated, info
 
 
@@ -50,6 +53,7 @@ for _id, _fault in [
     ("NaNObsPendulum-v0", "nan_obs"),
     ("CrashPendulum-v0", "raise"),
     ("KilledPendulum-v0", "sigkill"),
+    ("ShortPendulum-v0", "short"),
 ]:
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=lambda _f=_fault, **kw: _make(_f, **kw), max_episode_steps=200)

@@ -182,3 +182,29 @@ def test_report_charges_a_population_seed_its_share_of_the_wall_time():
     metrics = pd.DataFrame(columns=["env", "label", "seed", "split", "metric", "value", "episode"])
     out = add_derived(Study(Path("."), runs, pd.DataFrame(), metrics, pd.DataFrame())).runs
     assert out.s_per_step.tolist() == [0.01, 0.01]  # 25 steps/s for each of 4 seeds = 100 seed-steps/s
+
+
+def _actor_steps(agent) -> int:
+    return int(max(float(s["step"]) for s in agent.actor_opt.state.values()))
+
+
+@pytest.mark.parametrize("agent", ["td3", "ctd4", "ce_plus"])
+@pytest.mark.parametrize("fault", ["diverges", "episode_budget"])
+def test_a_seed_that_stops_first_never_decides_the_others_actor_updates(tmp_path, agent, fault):
+    # seed 2 stops first and sits first in the population: at step 150 (NaN reward), or at its
+    # 2-episode budget at step 100 (its episodes last 50 steps, the others' 200)
+    if fault == "diverges":
+        env, kw = "tests.faulty_envs:NaNRewardPendulum-v0", dict(steps=350)
+    else:
+        env, kw = "tests.faulty_envs:ShortPendulum-v0", dict(steps=400, episodes=2)
+    kw.update(warmup_steps=50, eval_every=0)
+    if agent == "ce_plus":  # a custom task: give the support Pendulum's, as its preset does
+        kw.update(v_min=-1000.0, v_max=0.0)
+    mixed = train_population([cfg(agent, 2, env, **kw), cfg(agent, 1, env, **kw)], [tmp_path / "a2", tmp_path / "a1"])
+    healthy = train_population([cfg(agent, 3, env, **kw), cfg(agent, 1, env, **kw)], [tmp_path / "b3", tmp_path / "b1"])
+    (_, survivor), (_, beside_healthy) = mixed[1], healthy[1]
+    n = kw["steps"] - kw["warmup_steps"]
+    assert survivor.n_updates == n and _actor_steps(survivor) == n // survivor.cfg.policy_delay
+    assert _actor_steps(beside_healthy) == n // beside_healthy.cfg.policy_delay
+    assert isinstance(mixed[0][0], DivergedError) if fault == "diverges" else mixed[0][0]["episodes"] == 2
+    assert_same_run(tmp_path / "a1", tmp_path / "b1")

@@ -303,8 +303,10 @@ class PopulationUpdate(_Compiled):
         super().__init__(first, step, opts, compile, population=agents)
         self.agents = list(agents)
 
-    def __call__(self, inputs: Sequence[tuple[tuple[Tensor, ...], bool]]) -> dict[str, Tensor]:
-        flag = inputs[0][1]
+    def __call__(self, inputs: Sequence[tuple[tuple[Tensor, ...], bool]], flag: bool | None = None) -> dict[str, Tensor]:
+        """``flag``: whether the actor and targets update (default: the first seed's); the loop passes
+        the running seeds' flag, as a stopped seed's inputs must not decide it."""
+        flag = inputs[0][1] if flag is None else flag
         args = [torch.stack(xs) for xs in zip(*(i[0] for i in inputs))]  # each (S, B, ...)
         with torch.autocast(self.agent.device.type, dtype=torch.bfloat16, enabled=self.agent.precision == "bf16"):
             return self._call(flag, *args)
