@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -318,6 +320,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _sigterm(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     import os
 
@@ -326,13 +332,23 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.simplefilter("default")
+    if threading.current_thread() is threading.main_thread():  # SIGTERM stops as Ctrl-C does: saved, resumable
+        signal.signal(signal.SIGTERM, _sigterm)
     try:
         return args.func(args)
     except QbinsError as e:
         print(f"qbins: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("qbins: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        from qbins.loop import Interrupted
+
+        if isinstance(e, Interrupted):
+            print(f"qbins: interrupted: {e}", file=sys.stderr)
+            return 128 + e.signum
+        print(
+            "qbins: interrupted (a study: runs in flight wrote resume.pt; rerun the same command to continue)",
+            file=sys.stderr,
+        )
         return 130
     except OSError as e:  # e.g. a full disk: files are written atomically, so a rerun resumes
         print(f"qbins: error: {e}", file=sys.stderr)

@@ -59,7 +59,7 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     except (gym.error.Error, ImportError) as e:  # e.g. missing extra dependency
         reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         if is_mujoco(env_id) and isinstance(e, gym.error.DependencyNotInstalled | ImportError):
-            reason = f"MuJoCo is not installed: pip install -e \".[mujoco]\" (or pip install \"gymnasium[mujoco]\")"
+            reason = 'MuJoCo is not installed: pip install -e ".[mujoco]" (or pip install "gymnasium[mujoco]")'
         raise QbinsError(f"cannot make env {env_id!r}: {reason}") from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):

@@ -12,7 +12,9 @@ from __future__ import annotations
 import contextlib
 import math
 import shutil
+import signal
 import sys
+import threading
 import time
 import warnings
 from collections import defaultdict
@@ -45,6 +47,46 @@ METRIC_COLUMNS = ["split", "step", "episode", "wall_time_s", "metric", "value"]
 
 class DivergedError(QbinsError):
     """The run produced a non-finite observation, reward, loss or parameter."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the run; each unfinished seed wrote ``resume.pt`` at the step it was at."""
+
+    def __init__(self, signum: int, step: int, outs: list[Path]):
+        self.signum, self.step, self.outs = signum, step, outs
+        name = signal.Signals(signum).name
+        if outs:
+            how = "; ".join(f"qbins train --resume {str(o)!r}" for o in outs[:3]) + (" ..." if len(outs) > 3 else "")
+            msg = f"{name} at step {step}: resume.pt written; continue with {how}"
+        else:
+            msg = f"{name} at step {step}: the run had no output directory, nothing was saved"
+        super().__init__(msg)
+
+
+class _Signals:
+    """SIGINT / SIGTERM set ``signum`` (the loop then saves and stops at the step's end); a second
+    one stops at once. Installed only in the main thread (elsewhere Python cannot)."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self.old: dict[int, Any] = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            if signum == signal.SIGINT:  # a second Ctrl-C: stop now, unsaved
+                raise KeyboardInterrupt
+            return  # a SIGTERM while saving (e.g. from the study that got the same Ctrl-C) changes nothing
+        self.signum = signum
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.old.items():
+            signal.signal(sig, handler)
 
 
 def seed_everything(seed: int) -> None:
@@ -124,6 +166,7 @@ def prepare_run_dir(out: Path, overwrite: bool) -> None:
     """Refuse a directory that already holds a run (unless ``overwrite``: then remove its run files)."""
     if not out.exists():
         return
+    io.remove_stale_temps(out)
     if not out.is_dir():
         raise QbinsError(f"--out {str(out)!r} is a file: give a directory")
     found = [name for name in RUN_FILES if (out / name).exists()]
@@ -184,7 +227,11 @@ def _set_rng_state(rng: dict[str, Any], env, sampler: torch.Generator) -> None:
     env.action_space.np_random.bit_generator.state = rng["action_space"]
 
 
-def _save_resume(out: Path, cfg: Config, state: LoopState, clock: _Clock, agent, buffer, env, sampler) -> None:
+def _save_resume(
+    out: Path, cfg: Config, state: LoopState, clock: _Clock, agent, buffer, env, sampler, episode=None
+) -> None:
+    """Everything the run needs to continue; ``episode``: the unfinished episode (written on a
+    signal, mid-episode), which the resumed run replays from its reset to the same state."""
     snapshot = asdict(state)
     snapshot.update(
         loop_s_before=clock.now(),
@@ -199,6 +246,8 @@ def _save_resume(out: Path, cfg: Config, state: LoopState, clock: _Clock, agent,
             "agent": checkpoint(agent, cfg),
             "buffer": buffer.state_dict(),
             "rng": _rng_state(env, sampler),
+            **({"episode": episode} if episode is not None else {}),
+            "fast": {"threads": torch.get_num_threads(), "precision": agent.precision},
         },
     )
 
@@ -381,6 +430,9 @@ class _Member:
     inputs: Any = None  # its last update's inputs
     result: Any = None  # summary, or the exception that stopped it
     final: dict[str, Any] | None = None  # its checkpoint when it finished
+    reset_seed: int | None = None  # the seed of its current episode's reset (the first episode's)
+    reset_env_rng: dict[str, Any] | None = None  # ... or the env's RNG state just before that reset
+    saved_episode: dict[str, Any] | None = None  # the unfinished episode of a resume.pt written on a signal
 
     def wants_more(self) -> bool:
         return self.state.step < self.cfg.steps and not (self.cfg.episodes and self.state.episode >= self.cfg.episodes)
@@ -412,19 +464,62 @@ def _member(cfg: Config, out: Path | None, saved, overwrite: bool, resume: bool)
     sampler = torch.Generator().manual_seed(cfg.seed)
     m = _Member(cfg, out, env, eval_env, agent, buffer, sampler, LoopState(), bound)
     m.obs, _ = env.reset(seed=cfg.seed)
+    m.reset_seed = cfg.seed
     if saved is not None:
+        io.remove_stale_temps(out)
         m.state = LoopState(**saved["loop"])
         load_into(agent, saved["agent"])
         buffer.load_state_dict(saved["buffer"])
-        _set_rng_state(saved["rng"], env, sampler)
-        m.obs, _ = env.reset()  # the episode after the checkpoint starts as it did in the original run
+        if "episode" in saved:  # written mid-episode on a signal: replay the episode to where it stopped
+            _replay_episode(m, saved["episode"])
+            _set_rng_state(saved["rng"], env, sampler)
+            m.saved_episode = saved["episode"]
+        else:
+            _set_rng_state(saved["rng"], env, sampler)
+            m.reset_seed, m.reset_env_rng = None, dict(saved["rng"]["env"])
+            m.obs, _ = env.reset()  # the episode after the checkpoint starts as it did in the original run
     elif out is not None:
         io.write_json(out / "config.json", cfg.to_dict())
     m.tb = _tb_writer(out, purge_step=m.state.step + 1 if saved is not None else None)
     m.record = _Recorder(m.state.rows, m.tb)
-    agent.reset_noise()
+    if m.saved_episode is None:
+        agent.reset_noise()  # (a resumed episode keeps its OU state, saved with the agent)
     m.rng = torch.get_rng_state()  # its torch stream as its single run has it: seeded, then drawn by init
     return m
+
+
+def _episode_state(m: _Member) -> dict[str, Any]:
+    """The unfinished episode: how its env was reset, its observation now and its running sums."""
+    ep = m.ep
+    return {
+        "reset_seed": m.reset_seed,
+        "reset_env_rng": m.reset_env_rng,
+        "obs": torch.as_tensor(np.asarray(m.obs, dtype=np.float64)),
+        "ret": ep.ret,
+        "length": ep.length,
+        "start_s": ep.start_s,
+        "sums": {k: v.detach().clone() for k, v in ep.sums.items()},
+        "counts": dict(ep.counts),
+    }
+
+
+def _replay_episode(m: _Member, saved: dict[str, Any]) -> None:
+    """Reset the env as the unfinished episode was reset and step it through that episode's actions
+    (the last ``length`` actions in the replay buffer): the env is then where the run stopped."""
+    env, buf, n = m.env, m.buffer, int(saved["length"])
+    if saved["reset_seed"] is not None:
+        obs, _ = env.reset(seed=int(saved["reset_seed"]))
+    else:
+        env.unwrapped.np_random.bit_generator.state = saved["reset_env_rng"]
+        obs, _ = env.reset()
+    for i in range(n):
+        obs, *_ = env.step(buf.act[(buf.ptr - n + i) % buf.capacity].cpu().numpy())
+    if not np.array_equal(np.asarray(obs, dtype=np.float64), saved["obs"].numpy()):
+        raise QbinsError(
+            f"cannot resume {str(m.out)!r} mid-episode: replaying the episode's {n} actions did not reach the "
+            "saved observation (the env is not deterministic given its seed and actions)"
+        )
+    m.obs, m.reset_seed, m.reset_env_rng = obs, saved["reset_seed"], saved["reset_env_rng"]
 
 
 def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
@@ -451,9 +546,33 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
     clock = _Clock(first.state, compile_s)
     for m in members:
         m.ep = Episode(clock.now())
+        if m.saved_episode is not None:
+            e = m.saved_episode
+            m.ep.start_s, m.ep.ret, m.ep.length, m.ep.sums = e["start_s"], e["ret"], e["length"], dict(e["sums"])
+            m.ep.counts.update(e["counts"])
         _guard(m, lambda m=m: _check_finite_step(m.state.step, m.state.episode + 1, m.obs, 0.0))
     extra = dict(compiled=compiled, compile_reason=compile_reason, population_size=len(members))
+    with _Signals() as signals:
+        _loop(members, population, clock, extra, threads, bar, signals)
+    bar.close()
+    results = []
+    for m in members:
+        if population is not None:  # give the agent its own tensors again, as it was when it finished
+            for t in [*m.agent.parameters(), *m.agent.buffers()]:
+                t.data = t.data.clone()
+            if m.final is not None:
+                load_into(m.agent, m.final)
+        results.append((m.result, m.agent))
+    return results
+
+
+def _loop(members: list[_Member], population, clock: _Clock, extra, threads: ThreadShare, bar, signals) -> None:
+    """Step every unfinished seed in lockstep until all are done (or a signal stops them)."""
+    first = members[0]
     while True:
+        if signals.signum is not None:
+            bar.close()
+            raise _interrupt(members, clock, signals.signum)
         for m in members:
             if m.result is None and not m.wants_more():
                 _finish(m, clock, extra)
@@ -470,16 +589,24 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
         if any(m.ended for m in running):
             threads.refresh()
         bar.update(max(m.state.step for m in active), first.state.last_return)
-    bar.close()
-    results = []
+
+
+def _interrupt(members: list[_Member], clock: _Clock, signum: int) -> Interrupted:
+    """Write every unfinished seed's resume.pt at the step it is at (mid-episode); the error to raise."""
+    saved = []
     for m in members:
-        if population is not None:  # give the agent its own tensors again, as it was when it finished
-            for t in [*m.agent.parameters(), *m.agent.buffers()]:
-                t.data = t.data.clone()
-            if m.final is not None:
-                load_into(m.agent, m.final)
-        results.append((m.result, m.agent))
-    return results
+        if m.result is None and m.out is not None:
+            m.state.last_checkpoint = m.state.step
+            _guard(
+                m,
+                lambda m=m: _save_resume(
+                    m.out, m.cfg, m.state, clock, m.agent, m.buffer, m.env, m.sampler, _episode_state(m)
+                ),
+            )
+            if m.tb is not None:
+                m.tb.flush()
+            saved.append(m.out)
+    return Interrupted(signum, max(m.state.step for m in members), saved)
 
 
 def _guard(m: _Member, fn) -> None:
@@ -559,6 +686,7 @@ def _after_step(m: _Member, clock: _Clock, save: bool) -> None:
         if save:
             state.last_checkpoint = step
             _save_resume(m.out, cfg, state, clock, m.agent, m.buffer, m.env, m.sampler)
+        m.reset_seed, m.reset_env_rng = None, dict(m.env.unwrapped.np_random.bit_generator.state)
         m.obs, _ = m.env.reset()
         _check_finite_step(step, state.episode + 1, m.obs, 0.0)
         m.agent.reset_noise()

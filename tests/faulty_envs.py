@@ -39,6 +39,11 @@ class Faulty(gym.Wrapper):
                 raise RuntimeError("simulated crash inside the env")
             elif self.fault == "sigkill":
                 os.kill(os.getpid(), signal.SIGKILL)
+            elif self.fault in ("sigint", "sigterm") and self.steps == AT_STEP:
+                marker = os.environ.get("QBINS_TEST_SIGNAL_MARKER")  # the signal comes once: not again on resume
+                if marker and not os.path.exists(marker):
+                    open(marker, "w").close()
+                    os.kill(os.getpid(), signal.SIGINT if self.fault == "sigint" else signal.SIGTERM)
         if self.armed and self.fault == "short" and self.steps % SHORT_EPISODE == 0:
             truncated = True  # seed 2's episodes end every SHORT_EPISODE steps: it meets an episode budget first
         return obs, reward, terminated, truncated, info
@@ -54,6 +59,8 @@ for _id, _fault in [
     ("CrashPendulum-v0", "raise"),
     ("KilledPendulum-v0", "sigkill"),
     ("ShortPendulum-v0", "short"),
+    ("InterruptedPendulum-v0", "sigint"),
+    ("TerminatedPendulum-v0", "sigterm"),
 ]:
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=lambda _f=_fault, **kw: _make(_f, **kw), max_episode_steps=200)

@@ -15,11 +15,20 @@ from qbins.critics import CategoricalCritic, GaussianCritic, ScalarCritic
 from qbins.errors import QbinsError
 from qbins.fastpath import decide_precision
 
-
 # Config keys that only one family of critic or actor reads (every other key is read by all agents).
 CATEGORICAL_KEYS = frozenset(
-    {"num_atoms", "v_max", "target", "loss", "hl_gauss_sigma", "twin_reduce", "critic_init", "critic_init_value",
-     "support", "support_reach"}
+    {
+        "num_atoms",
+        "v_max",
+        "target",
+        "loss",
+        "hl_gauss_sigma",
+        "twin_reduce",
+        "critic_init",
+        "critic_init_value",
+        "support",
+        "support_reach",
+    }
 )
 GAUSSIAN_KEYS = frozenset({"fusion"})
 DETERMINISTIC_KEYS = frozenset({"exploration", "exploration_noise", "policy_delay", "target_noise", "noise_clip"})
@@ -115,7 +124,12 @@ AGENTS: dict[str, AgentSpec] = {
         dict(loss="ce", **RECOMMENDED),
     ),
     "sac": AgentSpec(
-        "sac", "Haarnoja et al. 2018 (SAC v2)", _sac, dict(n_critics=2, policy_delay=1, target_noise=0.0), "scalar", "sac"
+        "sac",
+        "Haarnoja et al. 2018 (SAC v2)",
+        _sac,
+        dict(n_critics=2, policy_delay=1, target_noise=0.0),
+        "scalar",
+        "sac",
     ),
     "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", _td3, dict(n_critics=2, **_DELAYED), "scalar"),
     "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", _ctd4, dict(n_critics=3, **_DELAYED), "gaussian"),

@@ -303,7 +303,9 @@ class PopulationUpdate(_Compiled):
         super().__init__(first, step, opts, compile, population=agents)
         self.agents = list(agents)
 
-    def __call__(self, inputs: Sequence[tuple[tuple[Tensor, ...], bool]], flag: bool | None = None) -> dict[str, Tensor]:
+    def __call__(
+        self, inputs: Sequence[tuple[tuple[Tensor, ...], bool]], flag: bool | None = None
+    ) -> dict[str, Tensor]:
         """``flag``: whether the actor and targets update (default: the first seed's); the loop passes
         the running seeds' flag, as a stopped seed's inputs must not decide it."""
         flag = inputs[0][1] if flag is None else flag

@@ -206,9 +206,17 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+STOP_GRACE_S = 120.0  # how long an interrupted study waits for its workers to save their resume.pt
+
+
 def _worker(specs: list[RunSpec], out: str, conn, parent: int) -> None:
+    from qbins.loop import Interrupted
+
     _die_with_parent(parent)
-    conn.send(run_population(specs, out))
+    try:
+        conn.send(run_population(specs, out))
+    except Interrupted:  # its runs wrote resume.pt; the study's rerun continues them
+        os._exit(130)
     conn.close()
 
 
@@ -363,10 +371,16 @@ def _local(todo: list[list[RunSpec]], out: Path, workers: int):
             start()  # top up first, so the display shows what runs now
             for spec, result in finished:
                 yield spec, result, in_flight()
-    finally:
-        for proc, _recv, _ in running.values():  # interrupted: no run outlives its study
-            proc.kill()
-            proc.join()
+    finally:  # interrupted: no run outlives its study, but each in flight first saves its resume.pt
+        for proc, _recv, _ in running.values():
+            if proc.is_alive():
+                proc.terminate()  # SIGTERM: the worker's loop writes resume.pt at its step, then exits
+        deadline = time.monotonic() + STOP_GRACE_S
+        for proc, _recv, _ in running.values():
+            proc.join(max(deadline - time.monotonic(), 0.0))
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
 
 
 def _ray(todo: list[list[RunSpec]], out: Path, workers: int, address: str | None):

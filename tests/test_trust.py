@@ -1,0 +1,104 @@
+"""A run a user can trust: interrupts keep work, settings an agent ignores are said, files honour
+the umask, and temporary files of a killed write do not stay."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+
+import pytest
+
+import qbins
+from qbins import io
+from qbins.errors import QbinsError, QbinsWarning
+from tests.helpers import cli_sets
+from tests.test_population import assert_same_run
+
+QBINS = [sys.executable, "-m", "qbins.cli"]
+SMALL = dict(
+    steps=400, warmup_steps=100, batch_size=32, hidden=(32, 32), eval_every=100, eval_episodes=1,
+    test_episodes=2, q_episodes=1, threads=1, checkpoint_every=10_000,
+)  # fmt: skip
+
+
+def _train(env, out, marker, *extra, agent="ce"):
+    cmd = [*QBINS, "train", "--agent", agent, "--env", env, "--seed", "2", "--out", str(out), *cli_sets(SMALL), *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "QBINS_TEST_SIGNAL_MARKER": marker})
+
+
+@pytest.mark.parametrize("fault,rc", [("Interrupted", 130), ("Terminated", 143)])
+@pytest.mark.parametrize("agent", ["ce", "sac"])
+def test_a_signal_mid_episode_saves_and_resume_is_bit_identical(tmp_path, fault, rc, agent):
+    env = f"tests.faulty_envs:{fault}Pendulum-v0"  # the signal comes at step 150, mid-episode (200 steps)
+    done = tmp_path / "fired"
+    done.touch()  # the reference run: the marker exists, so no signal
+    ref = _train(env, tmp_path / "ref", str(done), agent=agent)
+    assert ref.returncode == 0, ref.stderr
+    p = _train(env, tmp_path / "run", str(tmp_path / "marker"), agent=agent)
+    assert p.returncode == rc, p.stderr
+    assert "at step 150: resume.pt written; continue with qbins train --resume" in p.stderr
+    assert (tmp_path / "run" / "resume.pt").is_file() and not (tmp_path / "run" / "summary.json").exists()
+    r = subprocess.run([*QBINS, "train", "--resume", str(tmp_path / "run")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert_same_run(tmp_path / "ref", tmp_path / "run")
+    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("ref", "run"))
+    assert a["eval_return_mean"] == b["eval_return_mean"] and a["update_steps"] == b["update_steps"]
+
+
+def test_support_auto_is_refused_for_agents_without_a_support():
+    for agent in ("sac", "td3", "ctd4"):
+        with pytest.raises(QbinsError, match=rf"support=auto is invalid for {agent}: only categorical critics"):
+            qbins.make_config(agent, "Pendulum-v1", support="auto")
+    assert qbins.make_config("ce_plus", "Pendulum-v1", support="auto").support == "auto"
+
+
+@pytest.mark.parametrize(
+    "agent,key,value,why",
+    [
+        ("sac", "policy_delay", 2, "used by"),
+        ("sac", "target_noise", 0.2, "used by"),
+        ("sac", "exploration", "ou", "used by"),
+        ("td3", "alpha_lr", 1e-3, "used by"),
+        ("td3", "num_atoms", 101, "used by"),
+        ("ce", "twin_reduce", "mean", "switched off"),  # one critic
+        ("ce", "hl_gauss_sigma", 0.5, "switched off"),  # the c51 target
+        ("ce", "fusion", "kalman", "used by ctd4"),
+    ],
+)
+def test_a_setting_the_agent_ignores_is_warned_about_in_one_line(agent, key, value, why):
+    with pytest.warns(QbinsWarning, match=rf"{key}=.* is ignored by {agent} \({why}"):
+        qbins.make_config(agent, "Pendulum-v1", **{key: value})
+
+
+def test_settings_the_agent_uses_are_not_warned_about():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", QbinsWarning)
+        qbins.make_config("ce_plus", "Pendulum-v1", twin_reduce="mean", hl_gauss_sigma=0.5)
+        qbins.make_config("sac", "Pendulum-v1", alpha_lr=1e-3, n_critics=2)
+        qbins.make_config("ctd4", "Pendulum-v1", fusion="kalman", policy_delay=3)
+
+
+def test_a_task_without_a_preset_gets_the_automatic_support_for_categorical_critics():
+    import tests.faulty_envs  # noqa: F401
+
+    cfg = qbins.make_config("ce", "tests.faulty_envs:CustomPendulum-v0")
+    assert cfg.support == "auto" and cfg.support_reach == 4.0
+    assert qbins.make_config("sac", "tests.faulty_envs:CustomPendulum-v0").support == "fixed"
+    fixed = qbins.make_config("ce", "tests.faulty_envs:CustomPendulum-v0", v_min=-10.0, v_max=10.0)
+    assert fixed.support == "fixed"  # a support the user gave is kept
+    assert qbins.make_config("ce", "Pendulum-v1").support == "fixed"  # a preset's support is kept
+
+
+def test_run_files_honour_the_umask_and_stale_temporaries_are_removed(tmp_path):
+    io.write_json(tmp_path / "a.json", {"x": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    with open(tmp_path / "b.json", "w") as fh:  # what open() gives a new file here
+        fh.write("{}")
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o666 & ~mask == (tmp_path / "b.json").stat().st_mode & 0o777
+    (tmp_path / ".resume.pt.abc123.tmp").write_bytes(b"half")
+    assert io.remove_stale_temps(tmp_path) == [tmp_path / ".resume.pt.abc123.tmp"]
+    assert not list(tmp_path.glob(".*.tmp"))
