@@ -44,6 +44,11 @@ class Faulty(gym.Wrapper):
                 if marker and not os.path.exists(marker):
                     open(marker, "w").close()
                     os.kill(os.getpid(), signal.SIGINT if self.fault == "sigint" else signal.SIGTERM)
+            elif self.fault == "parent_sigint" and self.steps == AT_STEP:  # Ctrl-C to the study, not its worker
+                marker = os.environ.get("QBINS_TEST_SIGNAL_MARKER")
+                if marker and not os.path.exists(marker):
+                    open(marker, "w").close()
+                    os.kill(os.getppid(), signal.SIGINT)
         if self.armed and self.fault == "short" and self.steps % SHORT_EPISODE == 0:
             truncated = True  # seed 2's episodes end every SHORT_EPISODE steps: it meets an episode budget first
         return obs, reward, terminated, truncated, info
@@ -61,6 +66,7 @@ for _id, _fault in [
     ("ShortPendulum-v0", "short"),
     ("InterruptedPendulum-v0", "sigint"),
     ("TerminatedPendulum-v0", "sigterm"),
+    ("StudyInterruptedPendulum-v0", "parent_sigint"),
 ]:
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=lambda _f=_fault, **kw: _make(_f, **kw), max_episode_steps=200)

@@ -102,3 +102,28 @@ def test_run_files_honour_the_umask_and_stale_temporaries_are_removed(tmp_path):
     (tmp_path / ".resume.pt.abc123.tmp").write_bytes(b"half")
     assert io.remove_stale_temps(tmp_path) == [tmp_path / ".resume.pt.abc123.tmp"]
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_an_interrupted_study_saves_its_runs_in_flight_and_its_rerun_continues_them(tmp_path):
+    env = "tests.faulty_envs:StudyInterruptedPendulum-v0"  # seed 2's worker sends the study SIGINT at step 150
+    sets = {**SMALL, "steps": 300}
+
+    def study(out, marker):
+        cmd = [*QBINS, "study", "--envs", env, "--agents", "ce", "--seeds", "2", "--out", str(out), "--workers", "1"]
+        env_vars = {**os.environ, "QBINS_TEST_SIGNAL_MARKER": marker}
+        return subprocess.run([*cmd, *cli_sets(sets)], capture_output=True, text=True, env=env_vars, timeout=600)
+
+    done = tmp_path / "fired"
+    done.touch()
+    assert study(tmp_path / "ref", str(done)).returncode == 0
+    p = study(tmp_path / "run", str(tmp_path / "marker"))
+    assert p.returncode == 130 and "rerun the same command to continue" in p.stderr, p.stderr
+    [run] = (tmp_path / "run").glob("*/ce/seed_2")
+    assert (run / "resume.pt").is_file() and not (run / "summary.json").exists()
+    again = study(tmp_path / "run", str(tmp_path / "marker"))
+    assert again.returncode == 0, again.stderr
+    import pandas as pd
+
+    assert pd.read_csv(tmp_path / "run" / "results.csv").resumed.tolist() == [True]
+    [ref] = (tmp_path / "ref").glob("*/ce/seed_2")
+    assert_same_run(ref, run)
