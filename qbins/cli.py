@@ -78,6 +78,11 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     if args.episodes <= 0:
         raise QbinsError(f"--episodes {args.episodes} is invalid: must be a positive integer")
+    if args.threads <= 0:
+        raise QbinsError(f"--threads {args.threads} is invalid: must be a positive integer")
+    import torch
+
+    torch.set_num_threads(args.threads)
     run = api.load(args.run_dir)
     returns = run.evaluate(args.episodes, seed=args.seed)
     result = {
@@ -238,8 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="run deterministic test episodes of a trained run")
     e.add_argument("run_dir")
-    e.add_argument("--episodes", type=int, default=100)
-    e.add_argument("--seed", type=int, default=None, help="seed of the first test episode")
+    e.add_argument("--episodes", type=int, default=100, help="test episodes (default: %(default)s)")
+    e.add_argument(
+        "--seed", type=int, default=None, help="seed of the first test episode (default: the run's own test seeds)"
+    )
+    e.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default: %(default)s; one is fastest for one policy)"
+    )
     e.set_defaults(func=_evaluate)
     from qbins.study import PRESETS, STUDIES
 
@@ -320,6 +330,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A qbins warning is one line, ``qbins: warning: ...``; others keep Python's format."""
+    from qbins.errors import QbinsWarning
+
+    if issubclass(category, QbinsWarning):
+        print(f"qbins: warning: {message}", file=sys.stderr)
+    else:
+        print(warnings.formatwarning(message, category, filename, lineno, line).rstrip(), file=sys.stderr)
+
+
 def _sigterm(signum, frame) -> None:
     raise KeyboardInterrupt
 
@@ -332,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.simplefilter("default")
+    # Box2D's SWIG bindings, imported by Gymnasium, warn about their own types on Python >= 3.12: not ours to fix
+    warnings.filterwarnings("ignore", r"builtin type (SwigPy\w+|swigvarlink) has no __module__", DeprecationWarning)
+    warnings.showwarning = _show_warning
     if threading.current_thread() is threading.main_thread():  # SIGTERM stops as Ctrl-C does: saved, resumable
         signal.signal(signal.SIGTERM, _sigterm)
     try:

@@ -261,7 +261,11 @@ def parse_value(key: str, text: str) -> Any:
     """Parse ``text`` as the type of config field ``key``; raise QbinsError naming both."""
     hints = _hints()
     if key not in hints:
-        raise QbinsError(f"unknown config key {key!r}: allowed {', '.join(sorted(hints))}")
+        import difflib
+
+        close = difflib.get_close_matches(key, list(hints), n=3, cutoff=0.6)
+        hint = f"did you mean {' or '.join(close)}? " if close else ""
+        raise QbinsError(f"unknown config key {key!r}: {hint}`qbins train --help` lists every key")
     t = hints[key]
     try:
         if get_origin(t) is Literal:

@@ -35,7 +35,7 @@ def check_env_id(env_id: str) -> None:
         if module:  # gym.make("module:EnvId") imports module, which registers EnvId
             importlib.import_module(module)
         gym.spec(name)
-    except (gym.error.Error, ImportError, ValueError, AssertionError) as e:
+    except (gym.error.Error, ImportError, ValueError, AssertionError, TypeError) as e:  # TypeError: ".mod:Id"
         reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise QbinsError(
             f"unknown env id {env_id!r} ({reason}): allowed any Gymnasium id with a Box action space that "

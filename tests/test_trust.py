@@ -127,3 +127,31 @@ def test_an_interrupted_study_saves_its_runs_in_flight_and_its_rerun_continues_t
     assert pd.read_csv(tmp_path / "run" / "results.csv").resumed.tolist() == [True]
     [ref] = (tmp_path / "ref").glob("*/ce/seed_2")
     assert_same_run(ref, run)
+
+
+def _cli(*args):
+    return subprocess.run([*QBINS, *args], capture_output=True, text=True)
+
+
+def test_a_relative_module_env_id_is_one_line():
+    p = _cli("train", "--env", ".foo:Bar-v0", "--steps", "10")
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "unknown env id '.foo:Bar-v0'" in lines[0], p.stderr
+
+
+def test_a_mistyped_set_key_suggests_the_key():
+    p = _cli("train", "--set", "actor_l=1", "--dry-run", "--steps", "0")
+    assert p.returncode == 2 and "did you mean actor_lr" in p.stderr and "alpha_lr, batch_size" not in p.stderr
+
+
+def test_cli_warnings_are_one_line_and_box2d_is_quiet():
+    p = _cli("train", "--agent", "sac", "--env", "BipedalWalker-v3", "--set", "policy_delay=2", "--dry-run", "--steps", "0")
+    assert p.returncode == 0, p.stderr
+    assert "qbins: warning: policy_delay=2 is ignored by sac" in p.stderr
+    assert "Swig" not in p.stderr and "swigvarlink" not in p.stderr and "DeprecationWarning" not in p.stderr
+
+
+def test_evaluate_has_threads_and_shows_its_defaults():
+    h = _cli("evaluate", "--help").stdout
+    h = " ".join(h.split())  # argparse wraps lines
+    assert "--threads" in h and "default: 100" in h and "default: the run's own test seeds" in h
