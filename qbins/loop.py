@@ -195,6 +195,11 @@ class LoopState:
     warmup_rewards: list[float] = field(default_factory=list)  # for support=auto only
     warmup_ends: list[int] = field(default_factory=list)  # index of each warm-up episode's last transition
     rows: list[dict[str, Any]] = field(default_factory=list)
+    # what the run decided when it started (a resumed run keeps it: other choices change the bits)
+    compiled: bool | None = None
+    compile_reason: str | None = None
+    precision: str | None = None
+    threads: int | None = None  # torch threads when the resume point was written
 
 
 class _Clock:
@@ -237,6 +242,8 @@ def _save_resume(
         loop_s_before=clock.now(),
         compile_s_before=state.compile_s_before + clock.compile_s(),
         eval_s_before=state.eval_s_before + clock.eval_s,
+        threads=torch.get_num_threads(),
+        precision=agent.precision,
     )
     io.write_torch(
         out / RESUME_FILE,
@@ -247,7 +254,6 @@ def _save_resume(
             "buffer": buffer.state_dict(),
             "rng": _rng_state(env, sampler),
             **({"episode": episode} if episode is not None else {}),
-            "fast": {"threads": torch.get_num_threads(), "precision": agent.precision},
         },
     )
 
@@ -400,7 +406,8 @@ def train_population(
         steps = ", ".join(f"seed {c.seed}: {s['loop']['step']}" for c, s in zip(cfgs, saved))
         raise QbinsError(f"cannot resume the population: its checkpoints are at different steps ({steps})")
     torch.set_flush_denormal(True)  # Adam moments of dead ReLUs decay into slow subnormal floats
-    threads = ThreadShare(base.threads)
+    pinned = saved[0]["loop"].get("threads") if resume and base.threads == 0 else None
+    threads = ThreadShare(pinned or base.threads)  # resumed with threads=0: the count it had when it saved
     try:
         return _train(cfgs, outs, saved, threads, progress, overwrite, resume)
     finally:
@@ -525,7 +532,16 @@ def _replay_episode(m: _Member, saved: dict[str, Any]) -> None:
 def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
     members = [_member(c, o, s, overwrite, resume) for c, o, s in zip(cfgs, outs, saved)]
     first, cfg = members[0], cfgs[0]
-    compiled, compile_reason = decide_compile(cfg.compile, cfg.device, first.bound - min(cfg.warmup_steps, first.bound))
+    if first.state.compiled is not None:  # resumed: as the run decided when it started
+        compiled, compile_reason = first.state.compiled, first.state.compile_reason
+    else:
+        compiled, compile_reason = decide_compile(
+            cfg.compile, cfg.device, first.bound - min(cfg.warmup_steps, first.bound)
+        )
+    for m in members:
+        m.state.compiled, m.state.compile_reason = compiled, compile_reason
+        if m.state.precision is not None:
+            m.agent.precision = m.state.precision
     population = None
     if len(members) == 1:
         first.rng = None  # the global stream is its own

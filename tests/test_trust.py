@@ -155,3 +155,20 @@ def test_evaluate_has_threads_and_shows_its_defaults():
     h = _cli("evaluate", "--help").stdout
     h = " ".join(h.split())  # argparse wraps lines
     assert "--threads" in h and "default: 100" in h and "default: the run's own test seeds" in h
+
+
+def test_resume_keeps_what_the_run_decided_at_its_start(tmp_path, monkeypatch):
+    import torch
+
+    from qbins import fastpath, loop
+
+    p = _train("tests.faulty_envs:InterruptedPendulum-v0", tmp_path / "run", str(tmp_path / "m"), "--set", "threads=0")
+    assert p.returncode == 130, p.stderr
+    saved = torch.load(tmp_path / "run" / "resume.pt", weights_only=True)["loop"]
+    assert saved["compiled"] is False and "too few" in saved["compile_reason"]
+    assert saved["precision"] == "fp32" and saved["threads"] >= 1
+    # another process would decide otherwise (e.g. a longer measured compile break-even): the run does not
+    monkeypatch.setattr(loop, "decide_compile", lambda *a: (True, "changed"))
+    monkeypatch.setattr(fastpath.ThreadShare, "refresh", lambda self: None)
+    run = qbins.resume(tmp_path / "run")
+    assert run.summary["compiled"] is False and run.summary["torch_threads"] == saved["threads"]
