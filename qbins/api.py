@@ -10,11 +10,14 @@ returns = run.evaluate(episodes=100)  # deterministic test episodes
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from qbins import io
@@ -59,22 +62,76 @@ class Run:
         return evaluate_agent(self.agent, self.config.env, episodes, seed)
 
 
-def make_config(agent: str = "ce", env: str = "Pendulum-v1", /, **overrides: Any) -> Config:
-    """Resolved config: field defaults < agent defaults < task preset (Table 2) < ``overrides``."""
-    return resolve(agent, env, overrides)
+EnvLike = str | gym.Env | Callable[[], gym.Env]
+
+
+def env_id(env: EnvLike) -> str:
+    """The Gymnasium id qbins makes its envs from (training, evaluation, tests all need fresh ones).
+
+    - a string: a registered id or ``module:EnvId`` (as ``gym.make`` takes it);
+    - a zero-argument factory (``lambda: MyEnv()``): registered under ``qbins-user/<Name>-v0``;
+    - a ``gymnasium.Env`` instance: made again from its spec (``gym.make(env.spec)``, wrappers
+      recorded in the spec included) when it has one, else a deep copy of it per env; an instance
+      that can do neither is refused (pass a factory).
+
+    An id registered here exists only in this process: to load the run elsewhere, register it there."""
+    if isinstance(env, str):
+        return env
+    if isinstance(env, gym.Env):
+        instance = env
+        spec = instance.spec
+        registered = gym.registry.get(spec.id) if spec is not None else None
+        if registered is not None and not spec.additional_wrappers and spec.kwargs == registered.kwargs:
+            return spec.id  # gym.make(id) as it came: its task preset applies
+        if spec is not None:
+
+            def factory(**kwargs):
+                return gym.make(spec, **kwargs)
+        else:
+            try:
+                copy.deepcopy(instance)
+            except Exception as e:
+                raise QbinsError(
+                    f"env {type(instance).__name__} cannot be made again (no spec, and a deep copy fails: "
+                    f"{type(e).__name__}): qbins needs fresh envs for evaluation; pass a zero-argument factory "
+                    f"such as lambda: {type(instance).__name__}(...)"
+                ) from None
+
+            def factory(**kwargs):
+                return copy.deepcopy(instance)
+
+        name = type(instance.unwrapped).__name__
+    elif callable(env):
+        factory, name = (lambda **kwargs: env()), getattr(env, "__name__", "Env").strip("<>") or "Env"
+    else:
+        raise QbinsError(f"env {env!r} is invalid: expected a Gymnasium id, module:EnvId, a gymnasium.Env or a factory")
+    name = "".join(c if c.isalnum() else "_" for c in name)
+    n = sum(1 for k in gym.registry if k.startswith(f"qbins-user/{name}"))
+    new_id = f"qbins-user/{name}{n}-v0"
+    gym.register(id=new_id, entry_point=factory)
+    return new_id
+
+
+def make_config(agent: str = "ce", env: EnvLike = "Pendulum-v1", /, **overrides: Any) -> Config:
+    """Resolved config: field defaults < agent defaults < task preset (Table 2) < ``overrides``.
+    ``env``: an id, ``module:EnvId``, a ``gymnasium.Env`` or a zero-argument factory (see ``env_id``)."""
+    return resolve(agent, env_id(env), overrides)
 
 
 def train(
     agent: str | Config = "ce",
-    env: str = "Pendulum-v1",
+    env: EnvLike = "Pendulum-v1",
     out: str | Path | None = None,
-    progress: bool | None = False,
+    progress: bool | None = True,
     overwrite: bool = False,
     **overrides: Any,
 ) -> Run:
     """Train an agent (name or full Config) and return the Run; writes ``out`` if given.
 
-    ``out`` must not hold a run already unless ``overwrite=True``; ``resume`` continues one."""
+    ``env``: a Gymnasium id, ``module:EnvId``, a ``gymnasium.Env`` or a zero-argument factory
+    (``env_id`` says how each is made again for evaluation). Shows the CLI's progress line
+    unless ``progress=False``. ``out`` must not hold a run already unless ``overwrite=True``;
+    ``resume`` continues one."""
     cfg = agent if isinstance(agent, Config) else make_config(agent, env, **overrides)
     summary, trained = _train(cfg, out, progress=progress, overwrite=overwrite)
     return Run(cfg, trained, summary, Path(out) if out is not None else None)
@@ -82,10 +139,10 @@ def train(
 
 def train_population(
     agent: str | Config = "ce",
-    env: str = "Pendulum-v1",
+    env: EnvLike = "Pendulum-v1",
     seeds=(1, 2, 3, 4),
     out: str | Path | None = None,
-    progress: bool | None = False,
+    progress: bool | None = True,
     overwrite: bool = False,
     **overrides: Any,
 ) -> list[Run]:

@@ -145,7 +145,9 @@ def test_a_mistyped_set_key_suggests_the_key():
 
 
 def test_cli_warnings_are_one_line_and_box2d_is_quiet():
-    p = _cli("train", "--agent", "sac", "--env", "BipedalWalker-v3", "--set", "policy_delay=2", "--dry-run", "--steps", "0")
+    p = _cli(
+        "train", "--agent", "sac", "--env", "BipedalWalker-v3", "--set", "policy_delay=2", "--dry-run", "--steps", "0"
+    )
     assert p.returncode == 0, p.stderr
     assert "qbins: warning: policy_delay=2 is ignored by sac" in p.stderr
     assert "Swig" not in p.stderr and "swigvarlink" not in p.stderr and "DeprecationWarning" not in p.stderr
@@ -172,3 +174,35 @@ def test_resume_keeps_what_the_run_decided_at_its_start(tmp_path, monkeypatch):
     monkeypatch.setattr(fastpath.ThreadShare, "refresh", lambda self: None)
     run = qbins.resume(tmp_path / "run")
     assert run.summary["compiled"] is False and run.summary["torch_threads"] == saved["threads"]
+
+
+def test_train_accepts_what_sb3_users_pass():
+    import gymnasium as gym
+    from gymnasium.envs.classic_control import PendulumEnv
+    from gymnasium.wrappers import TimeLimit
+
+    tiny = dict(steps=300, warmup_steps=100, hidden=(16, 16), batch_size=16, test_episodes=1, q_episodes=1)
+    tiny.update(eval_every=0, threads=1, progress=False)
+    assert qbins.train("ce", gym.make("Pendulum-v1"), **tiny).config.env == "Pendulum-v1"  # its preset applies
+    by_factory = qbins.train("ce", lambda: TimeLimit(PendulumEnv(), 200), **tiny)
+    by_instance = qbins.train("ce", TimeLimit(PendulumEnv(), 200), **tiny)
+    assert by_factory.config.env.startswith("qbins-user/") and by_instance.config.env.startswith("qbins-user/")
+    assert by_factory.summary["eval_return_mean"] == by_instance.summary["eval_return_mean"]
+    assert by_instance.evaluate(episodes=1).shape == (1,)  # fresh envs for evaluation
+
+    class NoCopy(TimeLimit):
+        def __deepcopy__(self, memo):
+            raise TypeError("holds a socket")
+
+    with pytest.raises(QbinsError, match="cannot be made again .* pass a zero-argument factory"):
+        qbins.train("ce", NoCopy(PendulumEnv(), 200), **tiny)
+    with pytest.raises(QbinsError, match="expected a Gymnasium id"):
+        qbins.train("ce", 3, **tiny)
+
+
+def test_python_train_shows_progress_unless_told_not_to(capfd):
+    tiny = dict(steps=300, warmup_steps=100, hidden=(16, 16), batch_size=16, test_episodes=1, q_episodes=1)
+    qbins.train("ce", "Pendulum-v1", eval_every=0, threads=1, **tiny)
+    assert "step 300/300" in capfd.readouterr().err
+    qbins.train("ce", "Pendulum-v1", eval_every=0, threads=1, progress=False, **tiny)
+    assert "step 300/300" not in capfd.readouterr().err
