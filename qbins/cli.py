@@ -217,7 +217,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=f"--set keys:\n{keys}",
     )
-    t.add_argument("--agent", default=None, help=f"one of: {', '.join(AGENTS)} (default ce)")
+    t.add_argument(
+        "--agent",
+        default=None,
+        help=f"one of: {', '.join(AGENTS)} (default ce, the paper's; ce_plus is the one qbins recommends)",
+    )
     t.add_argument("--env", default=None, help="Gymnasium id with a Box action space (default Pendulum-v1)")
     t.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
     t.add_argument("--steps", type=int, default=None, help="env steps (default: the task preset's budget)")
@@ -263,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
         "critic (each critic option alone), losses (ce agents also with the Wasserstein and Hellinger losses)",
     )
     st.add_argument("--envs", nargs="+", default=None, help="task ids (replace the preset's)")
-    st.add_argument("--agents", nargs="+", default=None, help="agents (replace the preset's)")
+    st.add_argument("--agents", nargs="+", default=None, help=f"agents (replace the preset's): {', '.join(AGENTS)}")
     st.add_argument("--seeds", default=None, help="e.g. 1-30 or 1,2,5-7")
     st.add_argument("--steps", type=int, default=None, help="steps per run (default: preset / task budget)")
     st.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field in every run")

@@ -38,7 +38,9 @@ def _f(default: Any, help: str) -> Any:
 class Config:
     """Everything one training run needs. Every field has a help string (``qbins train --help-set``)."""
 
-    agent: str = _f("ce", "agent name: ce, kl, sac, td3, ctd4")
+    agent: str = _f(
+        "ce", "agent name, a key of qbins.agents.AGENTS (qbins train --help lists them; ce_plus recommended)"
+    )
     env: str = _f("Pendulum-v1", "Gymnasium id of a task with a Box action space")
     seed: int = _f(1, "seed for torch, numpy, the env and its action space")
     steps: int = _f(20_000, "environment steps of training (an upper bound when `episodes` is set)")

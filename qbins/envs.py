@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import sys
 import warnings
 
 import gymnasium as gym
@@ -33,6 +34,9 @@ def check_env_id(env_id: str) -> None:
     module, _, name = env_id.rpartition(":")
     try:
         if module:  # gym.make("module:EnvId") imports module, which registers EnvId
+            if module not in sys.modules and not module.startswith("gymnasium"):
+                # importing runs the module's code: say which (a run directory names it in config.json)
+                print(f"qbins: importing module {module!r} for env {env_id!r}", file=sys.stderr, flush=True)
             importlib.import_module(module)
         gym.spec(name)
     except (gym.error.Error, ImportError, ValueError, AssertionError, TypeError) as e:  # TypeError: ".mod:Id"

@@ -206,3 +206,17 @@ def test_python_train_shows_progress_unless_told_not_to(capfd):
     assert "step 300/300" in capfd.readouterr().err
     qbins.train("ce", "Pendulum-v1", eval_every=0, threads=1, progress=False, **tiny)
     assert "step 300/300" not in capfd.readouterr().err
+
+
+def test_importing_a_users_module_is_said(tmp_path):
+    (tmp_path / "my_tasks.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register(id='MyPendulum-v0', entry_point='gymnasium.envs.classic_control:PendulumEnv', "
+        "max_episode_steps=200)\n"
+    )
+    p = subprocess.run(
+        [*QBINS, "train", "--env", "my_tasks:MyPendulum-v0", "--dry-run", "--steps", "0"],
+        capture_output=True, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "qbins: importing module 'my_tasks' for env 'my_tasks:MyPendulum-v0'" in p.stderr

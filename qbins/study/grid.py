@@ -24,7 +24,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     ),
     "quick": dict(
         envs=("Pendulum-v1",),
-        agents=ALL_AGENTS,
+        agents=(*ALL_AGENTS, "ce_plus"),  # the paper's methods and the one qbins recommends
         seeds=(1, 2, 3),
         sets=dict(steps=10_000, eval_every=1_000, eval_episodes=5, test_episodes=20, q_episodes=5),
     ),
