@@ -38,14 +38,16 @@ def test_iqm_ci_and_significance_rules():
     assert stats.significant({"n": 6, "p": 0.2}) is False
 
 
-def fabricate(root, labels, seeds=range(1, 7)):
-    """A study directory written by hand: ce is 70% faster per episode than sac, with known params."""
+def fabricate(root, labels, seeds=range(1, 7), episodes=100, total_steps=20_000):
+    """A study directory written by hand: ce is 70% faster per episode than sac, with known params;
+    by default at the paper's budget (100 episodes), so that claims about learning are judged."""
     rng = np.random.default_rng(0)
     facts = {
         "ce": dict(t=0.3, params=147_252, ret=-150.0, sps=250.0, qsd=0.1),
         "kl": dict(t=0.3, params=147_252, ret=-150.0, sps=250.0, qsd=0.1),
         "sac": dict(t=1.0, params=202_000, ret=-300.0, sps=100.0, qsd=10.0),
         "ctd4": dict(t=1.1, params=471_047, ret=-400.0, sps=80.0, qsd=5.0),
+        "ce_plus": dict(t=0.5, params=230_503, ret=-100.0, sps=150.0, qsd=0.1),
     }
     rows = []
     for lab in labels:
@@ -73,7 +75,9 @@ def fabricate(root, labels, seeds=range(1, 7)):
                     seed=s,
                     path=f"Pendulum-v1/{lab}/seed_{s}",
                     status="ok",
-                    total_steps=1000,
+                    total_steps=total_steps,
+                    episodes=episodes,
+                    update_steps=total_steps - 1000,
                     train_time_per_episode_s=f["t"],
                     params_total=f["params"],
                     params_critic=f["params"] - 67_000,
@@ -92,13 +96,13 @@ def test_claims_on_a_synthetic_study_with_known_answers(tmp_path):
     fabricate(tmp_path, ["ce", "kl", "sac", "ctd4"])
     c = claims(load_study(tmp_path)).set_index("claim")
     row = c.loc["CE needs 40-60% less training time than SAC (per episode)"]
-    assert row.measured == "Pendulum-v1: 70.0% less" and row.verdict == "reproduced"
+    assert row.measured == "Pendulum-v1: 70.0% less" and row.verdict == "larger than claimed"  # not in 40-60
     step = c.loc["CE needs 40-60% less training time than SAC (per step)"]  # 1/250 vs 1/100 s per step
     assert step.measured == "Pendulum-v1: 60.0% less" and step.verdict == "reproduced"
     ctd4 = c.loc["CE needs 40-60% less training time than CTD4 (per step)"]  # 1/250 vs 1/80: 68% less
-    assert ctd4.measured == "Pendulum-v1: 68.0% less"
+    assert ctd4.measured == "Pendulum-v1: 68.0% less" and ctd4.verdict == "larger than claimed"
     params = c.loc["CE has 75-77% fewer parameters than CTD4"]
-    assert params.measured.startswith("Pendulum-v1: 68.7% fewer") and params.verdict == "not reproduced"
+    assert params.measured.startswith("Pendulum-v1: 68.7% fewer") and params.verdict == "smaller than claimed"
     same = c.loc["CE and KL behave differently (reported as two methods)"]
     assert same.verdict == "not reproduced"
     sig = c.loc["CE final return significantly above SAC (paired t-test, every task)"]
@@ -111,8 +115,9 @@ def test_claims_on_a_synthetic_study_with_known_answers(tmp_path):
     assert c.loc["Every method solves MountainCarContinuous (return >= 90)"].verdict == "not measurable at this scale"
     lunar = "KL (the proposed method) has the highest final return on LunarLander"
     assert c.loc[lunar].verdict == "not measurable at this scale"
-    assert c.loc["SAC takes 0.8-1.2 s per training episode"].verdict == "reproduced"  # fabricated 1.0 s
-    assert c.loc["CE takes 0.33-0.7 s per training episode"].verdict == "not reproduced"  # fabricated 0.3 s
+    machine = "not comparable (machine-dependent)"  # absolute seconds: shown, never judged
+    assert c.loc["SAC takes 0.8-1.2 s per training episode"].verdict == machine
+    assert c.loc["CE takes 0.33-0.7 s per training episode"].measured == "Pendulum-v1: 0.3"
     assert c.loc["CE has about 11,000-13,000 parameters"].measured == "Pendulum-v1: 147,252"
     spike = c.loc["Pendulum loss spikes: SAC up to ~7,000"]  # fabricated max |critic loss| 3.0 vs ~7,000
     assert spike.measured == "Pendulum-v1: 3" and spike.verdict == "not reproduced"
@@ -236,6 +241,7 @@ def test_mountaincar_solved_rule_and_new_claims_are_data():
             "label": ["ce", "ce", "sac", "sac"],
             "seed": [1, 2, 1, 2],
             "eval_return_mean": [93.0, 95.0, -0.02, 92.0],
+            "episodes": 100,  # the paper's budget: claims about learning are judged
         }
     )
     study = SimpleNamespace(runs=runs)
@@ -279,12 +285,12 @@ def test_best_rule_tests_the_claimed_winner_against_the_best():
 
     sac, ctd4 = [10.0, 12.0, 11.0, 13.0, 14.0], [0.0, 1.0, 2.0, 3.0, 4.0]  # d = 10, 11, 9, 10, 10
     runs = pd.DataFrame(
-        {"env": "BipedalWalker-v3", "label": ["sac"] * 5 + ["ctd4"] * 5, "seed": [*range(1, 6)] * 2}
+        {"env": "BipedalWalker-v3", "label": ["sac"] * 5 + ["ctd4"] * 5, "seed": [*range(1, 6)] * 2, "episodes": 100}
     ).assign(eval_return_mean=sac + ctd4)
     claim = Claim("CTD4 is best", "t", "m", "best", dict(env="BipedalWalker-v3", winners=("ctd4",)))
     row = evaluate(SimpleNamespace(runs=runs), [claim]).iloc[0]
     # mean(d) = 10, sd(d) = sqrt(0.5): t = 10 / (sqrt(0.5) / sqrt(5)) = 31.62
-    assert row.verdict == "not reproduced" and row.measured.startswith("best: sac (12.0)")
+    assert row.verdict == "not reproduced" and row.measured.startswith("best of the paper's methods: sac (12.0)")
     assert row.note.startswith("sac vs ctd4, paired: t=31.62, p=") and row.note.endswith("(significant at 0.05)")
     won = runs.assign(eval_return_mean=ctd4 + sac)
     assert evaluate(SimpleNamespace(runs=won), [claim]).iloc[0].tolist()[-2:] == ["reproduced", ""]
@@ -383,7 +389,7 @@ def test_signed_rank_test_against_scipy_and_the_equal_rule():
     assert np.isclose(t["effect"], (14 - 1) / 15)
     assert stats.signed_rank_test(a, a)["reason"] == "identical values in every pair"
     claim = Claim("differ", "t", "m", "equal", dict(a="ce", b="kl"))
-    runs = pd.DataFrame({"env": "E", "label": ["ce"] * 6 + ["kl"] * 6, "seed": [*range(1, 7)] * 2})
+    runs = pd.DataFrame({"env": "E", "label": ["ce"] * 6 + ["kl"] * 6, "seed": [*range(1, 7)] * 2, "episodes": 100})
     # float drift: one large and five small differences of both signs are not a difference of methods
     drift = runs.assign(eval_return_mean=[*a, *(a + [11.4, -0.3, 0.4, -0.7, -0.9, 1.6])])
     row = evaluate(SimpleNamespace(runs=drift), [claim]).iloc[0]
@@ -394,3 +400,63 @@ def test_signed_rank_test_against_scipy_and_the_equal_rule():
     assert evaluate(SimpleNamespace(runs=apart), [claim]).iloc[0].verdict == "reproduced"  # exact p = 2/64
     few = runs[runs.seed <= 3].assign(eval_return_mean=[*a[:3], *(a[:3] + 50)])
     assert evaluate(SimpleNamespace(runs=few), [claim]).iloc[0].verdict == "not measurable at this scale"
+
+
+def test_range_claims_need_their_ci_inside_the_range():
+    from qbins.analysis.claims import range_verdict
+
+    assert range_verdict(61.5, 62.8, 40, 60) == "larger than claimed"  # a 62% measurement against 40-60%
+    assert range_verdict(55.0, 62.0, 40, 60) == "reproduced"  # consistent with the range
+    assert range_verdict(30.0, 38.0, 40, 60) == "smaller than claimed"
+    assert range_verdict(-5.0, 10.0, 40, 60) == "not reproduced"  # the other direction is possible
+    assert range_verdict(59.99999, 60.00001, 40, 60) == "reproduced"  # judged at the shown 0.1%
+
+
+def test_percent_phrasing_never_says_negative_less():
+    from qbins.analysis.claims import change_text
+
+    assert change_text(1 + 1665.2 / 100, "less") == "17.7x more"  # was "-1665.2% less"
+    assert change_text(1.043, "lower") == "4.3% higher"  # was "-4.3% lower"
+    assert change_text(1.991, "lower") == "99.1% higher"
+    assert change_text(0.378, "less") == "62.2% less"
+
+
+def test_best_on_task_is_decided_among_the_papers_methods(tmp_path):
+    fabricate(tmp_path, ["ce", "sac", "ctd4", "ce_plus"])  # ce_plus (-100) beats ce (-150): not the paper's
+    c = claims(load_study(tmp_path)).set_index("claim")
+    from qbins.analysis.claims import CLAIMS, best
+
+    winner = best(load_study(tmp_path), "Pendulum-v1", ("kl",))
+    assert winner[1] == "reproduced" and winner[0].startswith("best of the paper's methods: ce")
+    assert "not the paper's: ce_plus -10" in winner[0]
+    assert any(cl.rule == "best" for cl in CLAIMS) and len(c)
+
+
+def test_a_smoke_scale_study_judges_no_claim_about_learning(tmp_path):
+    fabricate(tmp_path, ["ce", "kl", "sac", "ctd4"], seeds=range(1, 3), episodes=10, total_steps=2_000)
+    c = claims(load_study(tmp_path)).set_index("claim")
+    nm = "not measurable at this scale"
+    for claim in (
+        "KL has ~10% lower Q-value MAE on Pendulum than the best baseline",
+        "CE has >95% lower volatility than SAC (in value units)",
+        "CE needs 40-60% less training time than CTD4 (per step)",
+        "CE needs 40-60% less training time than SAC (per episode)",
+        "CE final return significantly above SAC (paired t-test, every task)",
+        "Pendulum loss spikes: SAC up to ~7,000",
+    ):
+        assert c.loc[claim].verdict == nm, claim
+    assert c.loc["CE has 75-77% fewer parameters than CTD4"].verdict == "smaller than claimed"  # needs no learning
+    assert c.loc["SAC takes 0.8-1.2 s per training episode"].verdict == "not comparable (machine-dependent)"
+
+
+def test_minimum_detectable_effect_against_a_hand_computation():
+    # G*Power 3.1, t tests, matched pairs, two-tailed, alpha 0.05, power 0.8, n = 30: d_z = 0.5292
+    assert abs(stats.paired_mde(30, 0.05) - 0.5292) < 1e-3
+    for n, alpha in ((5, 0.01), (10, 0.05), (30, 0.01)):
+        d = stats.paired_mde(n, alpha)
+        crit = sps.t.ppf(1 - alpha / 2, n - 1)
+        power = sps.nct.sf(crit, n - 1, d * np.sqrt(n)) + sps.nct.cdf(-crit, n - 1, d * np.sqrt(n))
+        assert abs(power - 0.8) < 1e-6
+    mean, lo, hi = stats.paired_effect_ci(A, B)
+    half = sps.t.ppf(0.975, 5) * (A - B).std(ddof=1) / np.sqrt(6)
+    assert np.isclose(mean, (A - B).mean()) and np.isclose(hi - mean, half) and np.isclose(mean - lo, half)

@@ -19,6 +19,14 @@ import pandas as pd
 from qbins.analysis import stats
 
 NM = "not measurable at this scale"
+LARGER, SMALLER = "larger than claimed", "smaller than claimed"
+MACHINE = "not comparable (machine-dependent)"
+PAPER_METHODS = ("ce", "kl", "sac", "ctd4")  # the methods the paper compares; qbins's own agents never decide
+RANGE_RULE = (
+    "a range claim is reproduced when the 95% CI over seeds of the measured value overlaps the claimed range; "
+    "entirely beyond it in the claimed direction: 'larger than claimed'; entirely short of it but in the claimed "
+    "direction: 'smaller than claimed'; otherwise 'not reproduced'"
+)
 SOLVED = {"MountainCarContinuous-v0": 90.0, "LunarLanderContinuous-v3": 200.0, "BipedalWalker-v3": 300.0}
 KL_NOTE = "judged on ce's runs: KL and CE have identical gradients (tested)"
 
@@ -30,6 +38,56 @@ class Claim:
     measures: str
     rule: str
     params: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def needs(self) -> dict[str, Any]:
+        """The scale the claim needs: seeds per agent, and for claims about returns, Q-values or
+        losses that the agents learned (every run at the paper's budget); for time claims enough
+        learning steps per run that compilation and warm-up do not dominate."""
+        metric = self.params.get("metric")
+        if metric in TIME_METRICS:
+            return {"seeds": 3, "learn_steps": LEARN_STEPS_FOR_TIME}
+        if str(metric).startswith("params"):
+            return {}
+        if self.rule in ("best", "significant", "equal", "solves"):  # these rules count their own seeds
+            return {"learned": True}
+        return {"seeds": 5, "learned": True}
+
+
+LEARN_STEPS_FOR_TIME = 5_000
+PAPER_EPISODES = 100  # the paper's budget: 100 training episodes per task (spec; README)
+
+
+def at_paper_budget(run: pd.Series) -> bool:
+    """A run trained at least the paper's budget: 100 episodes, or its task preset's full step budget."""
+    from qbins.config import PRESETS
+
+    steps = PRESETS.get(run.env, {}).get("steps", 20_000)
+    return bool(run.get("episodes", 0) >= PAPER_EPISODES or run.get("total_steps", 0) >= steps)
+
+
+def scale_problem(study, claim: Claim, envs: list[str] | None) -> str:
+    """Why ``study`` is below the scale ``claim`` needs on ``envs`` ('' when it is not)."""
+    needs = claim.needs
+    r = study.runs if not envs else study.runs[study.runs.env.isin(envs)]
+    p = claim.params
+    labels = [p[k] for k in ("a", "b") if k in p] + list(p.get("winners", ())) + list(p.get("baselines", ()))
+    if claim.rule in ("best", "solves"):
+        labels += list(p.get("labels", PAPER_METHODS))
+    labels = {_label(study, lab)[0] for lab in labels}
+    r = r[r.label.isin(labels)] if labels else r
+    if r.empty or not needs:
+        return ""
+    seeds = int(r.groupby(["env", "label"]).seed.nunique().min())
+    if seeds < needs.get("seeds", 0):
+        return f"needs >= {needs['seeds']} seeds per agent (has {seeds})"
+    if needs.get("learned") and not all(at_paper_budget(row) for _, row in r.iterrows()):
+        return f"needs agents that learned: every run at the paper's budget ({PAPER_EPISODES} episodes)"
+    if "learn_steps" in needs and "update_steps" in r:
+        learn = int(r.update_steps.fillna(0).min())
+        if learn < needs["learn_steps"]:
+            return f"needs >= {needs['learn_steps']:,} learning steps per run to time (has {learn:,})"
+    return ""
 
 
 def _label(study, label: str) -> tuple[str, str]:
@@ -63,6 +121,43 @@ def _machine(runs: pd.DataFrame) -> pd.Series:
     return runs.cpu.where(runs.cpu.notna(), "unrecorded").astype(str)
 
 
+def _pair_runs(study, metric: str, a: str, b: str, env: str) -> tuple[pd.Series, pd.Series, str]:
+    """The values of ``metric`` for a's and b's runs on ``env`` that may be compared (times: one CPU)."""
+    ra, rb = _runs(study, a, env), _runs(study, b, env)
+    if metric not in TIME_METRICS:
+        return ra[metric], rb[metric], ""
+    ma, mb = _machine(ra), _machine(rb)
+    shared = set(ma) & set(mb)
+    if not shared:
+        cpus = f"{a} on {', '.join(sorted(set(ma)))}, {b} on {', '.join(sorted(set(mb)))}"
+        return ra[metric].iloc[:0], rb[metric].iloc[:0], f"{env}: timed on different CPUs ({cpus}), not compared"
+    cpu = max(sorted(shared), key=lambda c: int((ma == c).sum() + (mb == c).sum()))
+    left = int((ma != cpu).sum() + (mb != cpu).sum())
+    note = f"{env}: {left} run(s) timed on another CPU than {cpu} left out" if left else ""
+    return ra[ma == cpu][metric], rb[mb == cpu][metric], note
+
+
+def change_text(ratio: float, unit: str = "less") -> str:
+    """mean_a / mean_b as a reader says it: '62.2% less', '4.3% more', '17.7x more' (never '-1665% less')."""
+    opposite = {"less": "more", "fewer": "more", "lower": "higher"}.get(unit, "more")
+    if not np.isfinite(ratio):
+        return "n/a"
+    if ratio <= 1:
+        return f"{100 * (1 - ratio):.1f}% {unit}"
+    return f"{ratio:.1f}x {opposite}" if ratio >= 2 else f"{100 * (ratio - 1):.1f}% {opposite}"
+
+
+def range_verdict(lo_ci: float, hi_ci: float, lo: float, hi: float) -> str:
+    """RANGE_RULE on a reduction in percent (positive: the claimed direction) with its CI [lo_ci, hi_ci],
+    judged at the 0.1% the report shows (60.000001% is 60.0%)."""
+    lo_ci, hi_ci = round(lo_ci, 1), round(hi_ci, 1)
+    if hi_ci < lo:
+        return SMALLER if lo_ci > 0 else "not reproduced"
+    if lo_ci > hi:
+        return LARGER
+    return "reproduced"
+
+
 def _pair(study, metric: str, a: str, b: str, env: str) -> tuple[float, float, str]:
     """Means of ``metric`` for a and b on ``env``. A time is compared only between runs timed on one CPU:
     the CPU that most of a's and b's runs share; runs timed elsewhere are left out (and said so), and
@@ -94,20 +189,33 @@ def _pairs(study, metric: str, a: str, b: str) -> tuple[dict[str, tuple[float, f
 
 
 # --- rules ------------------------------------------------------------------------------------
-def reduction(study, metric: str, a: str, b: str, lo: float, hi: float | None = None, unit: str = "less"):
-    """100 (1 - mean_a / mean_b) per task where both ran; reproduced when every task's value is in [lo, hi].
-    Times are compared per task between runs timed on one CPU (``_pair``)."""
+def reduction(study, metric: str, a: str, b: str, lo: float, hi: float = 100.0, unit: str = "less"):
+    """100 (1 - mean_a / mean_b) per task where both ran, with a bootstrap 95% CI over seeds, judged
+    by RANGE_RULE against [lo, hi] (a one-sided claim such as '>95% less' has hi = 100). The claim's
+    verdict is the tasks' common verdict, 'not reproduced' when they differ. Times are compared per
+    task between runs timed on one CPU (``_pair_runs``)."""
     a, note = _label(study, a)
     if metric not in study.runs:
         return "-", NM, _envs(study, a, b), note
-    means, envs, notes = _pairs(study, metric, a, b)
+    envs, parts, verdicts, notes = _envs(study, a, b), [], [], []
+    for e in envs:
+        va, vb, n = _pair_runs(study, metric, a, b, e)
+        notes += [n] if n else []
+        va, vb = va.dropna(), vb.dropna()
+        if not len(va) or not len(vb):
+            continue
+        ratio, r_lo, r_hi = stats.ratio_ci(va, vb)
+        c_lo, c_hi = 100 * (1 - r_hi), 100 * (1 - r_lo)
+        verdicts.append(range_verdict(c_lo, c_hi, lo, hi))
+        ci = "" if r_lo == r_hi else f" (95% CI {change_text(r_hi, unit)} to {change_text(r_lo, unit)})"
+        parts.append(f"{e}: {change_text(ratio, unit)}{ci}")
     note = "; ".join(x for x in (note, *notes) if x)
-    if not means:
+    if not verdicts:
         return "-", NM, envs, note
-    vals = {e: 100 * (1 - va / vb) for e, (va, vb) in means.items()}
-    ok = all(np.isfinite(v) and v >= lo and (hi is None or v <= hi) for v in vals.values())
-    text = "; ".join(f"{e}: {v:.1f}% {unit}" for e, v in vals.items())
-    return text, "reproduced" if ok else "not reproduced", envs, note
+    verdict = verdicts[0] if len(set(verdicts)) == 1 else "not reproduced"
+    if len(set(verdicts)) > 1:
+        note = "; ".join(x for x in (f"tasks differ: {', '.join(verdicts)}", note) if x)
+    return "; ".join(parts), verdict, envs, note
 
 
 def increase(study, metric: str, a: str, b: str, claimed: float):
@@ -141,19 +249,22 @@ def absolute(study, metric: str, a: str, lo: float, hi: float, note: str = "", e
     vals = {e: _mean(study, metric, a, e) for e in envs}
     ok = all(lo <= v <= hi for v in vals.values())
     text = "; ".join(f"{e}: {v:,.0f}" if abs(v) >= 100 else f"{e}: {v:.3g}" for e, v in vals.items())
-    return text, "reproduced" if ok else "not reproduced", envs, "; ".join(x for x in (note, knote) if x)
+    verdict = MACHINE if metric in TIME_METRICS else ("reproduced" if ok else "not reproduced")
+    return text, verdict, envs, "; ".join(x for x in (note, knote) if x)
 
 
 def best(study, env: str, winners: tuple[str, ...], min_seeds: int = stats.MIN_SEEDS_FOR_SIGNIFICANCE):
     """The claimed ``winners`` have the highest mean final return on ``env``; when they do not, the best
     is tested against the best claimed winner (paired t-test over seeds). kl stands aside wherever ce
     ran (it is judged on ce's runs), so its few seeds block no call."""
-    r = study.runs[study.runs.env == env]
-    if (r.label == "ce").any():
-        r = r[r.label != "kl"]
+    shown = study.runs[study.runs.env == env]
+    if (shown.label == "ce").any():
+        shown = shown[shown.label != "kl"]
+    r = shown[shown.label.isin(PAPER_METHODS)]  # the paper's methods decide; qbins's own agents are shown
     if r.empty or r.groupby("label").seed.nunique().min() < min_seeds:
         return "-", NM, [env], f"needs {env} with >= {min_seeds} seeds per agent"
     means = r.groupby("label").eval_return_mean.mean()
+    others = shown[~shown.label.isin(PAPER_METHODS)].groupby("label").eval_return_mean.mean()
     win = {w for w in winners} | ({"ce"} if "kl" in winners else set())
     top = str(means.idxmax())
     notes = [KL_NOTE] if "kl" in winners else []
@@ -167,8 +278,11 @@ def best(study, env: str, winners: tuple[str, ...], min_seeds: int = stats.MIN_S
         call = stats.verdict_text(t)
         sig = {"yes": "significant", "no": "not significant"}.get(call, call)
         notes.insert(0, f"{top} vs {w}, paired: {gap} ({sig} at 0.05)")
+    beside = f" (not the paper's: {', '.join(f'{k} {v:.1f}' for k, v in others.items())})" if len(others) else ""
     return (
-        f"best: {top} ({means.max():.1f}); " + ", ".join(f"{k} {v:.1f}" for k, v in means.items()),
+        f"best of the paper's methods: {top} ({means.max():.1f}); "
+        + ", ".join(f"{k} {v:.1f}" for k, v in means.items())
+        + beside,
         "reproduced" if top in win else "not reproduced",
         [env],
         "; ".join(notes),
@@ -185,10 +299,29 @@ def significant(study, a: str, b: str, env: str | None = None, alpha: float = 0.
         common = ga.index.intersection(gb.index)
         if not len(common):
             continue
-        t = stats.paired_test(ga.loc[common].eval_return_mean, gb.loc[common].eval_return_mean)
+        xa, xb = ga.loc[common].eval_return_mean, gb.loc[common].eval_return_mean
+        t = stats.paired_test(xa, xb)
         call = stats.verdict_text(t, alpha)
         calls.append((call, t))
-        parts.append(f"{e}: t={t['t']:.2f}, p={t['p']:.3g}, d_z={t['effect']:.2f}, n={t['n']}")
+        diff, d_lo, d_hi = stats.paired_effect_ci(xa, xb)
+        mde = stats.paired_mde(len(common), alpha)
+        sd = float(np.std(np.asarray(xa, float) - np.asarray(xb, float), ddof=1)) if len(common) > 1 else float("nan")
+        parts.append(
+            f"{e}: t={t['t']:.2f}, p={t['p']:.3g}, n={t['n']}; mean difference {diff:+.1f} (95% CI {d_lo:+.1f} to "
+            f"{d_hi:+.1f}), d_z={t['effect']:.2f}; smallest detectable at power 0.8, alpha {alpha:g}: d_z {mde:.2f} "
+            f"(~{mde * sd:.1f} return)"
+        )
+        if call == "no":
+            seen = abs(t["effect"]) if np.isfinite(t["effect"]) else 0.0
+            n = t["n"]
+            if seen < mde:
+                why = (
+                    f"{e}: underpowered: the observed d_z {seen:.2f} is below the {mde:.2f} that {n} seeds detect "
+                    "with power 0.8, so 'not reproduced' cannot tell no effect from a small one"
+                )
+            else:
+                why = f"{e}: {n} seeds detect d_z >= {mde:.2f} with power 0.8: no effect of the size observed"
+            note = "; ".join(x for x in (note, why) if x)
     if not calls or any(c.startswith("not called") for c, _ in calls):
         return "; ".join(parts) or "-", NM, envs, note
     ok = all(c == "yes" and (t["t"] > 0) == better for c, t in calls)
@@ -203,7 +336,7 @@ def q_mae_vs_best(study, a: str, env: str, baselines: tuple[str, ...], min_reduc
     ref = min(_mean(study, "q_mae", b, env) for b in have)
     mine = _mean(study, "q_mae", a, env)
     red = 100 * (1 - mine / ref)
-    text = f"{red:.1f}% lower" if red >= 0 else f"{-red:.0f}% higher"
+    text = change_text(mine / ref, "lower")
     return (
         f"{text} ({a} {mine:.1f} vs best baseline {ref:.1f})",
         "reproduced" if red >= min_reduction else ("not reproduced"),
@@ -292,7 +425,7 @@ CLAIMS: list[Claim] = [
             "abstract, Table 3",
             _STEP,
             "reduction",
-            dict(metric="s_per_step", a=a, b=b, lo=40.0),
+            dict(metric="s_per_step", a=a, b=b, lo=40.0, hi=60.0),
         )
         for a in ("ce", "kl")
         for b in ("sac", "ctd4")
@@ -303,7 +436,7 @@ CLAIMS: list[Claim] = [
             "abstract, Table 3",
             _EPISODE,
             "reduction",
-            dict(metric="train_time_per_episode_s", a=a, b=b, lo=40.0),
+            dict(metric="train_time_per_episode_s", a=a, b=b, lo=40.0, hi=60.0),
         )
         for a in ("ce", "kl")
         for b in ("sac", "ctd4")
@@ -470,9 +603,13 @@ def evaluate(
     rows = []
     for c in claims:
         measured, verdict, envs, note = RULES[c.rule](study, **c.params)
+        if verdict not in (NM, "not comparable", MACHINE) and (problem := scale_problem(study, c, envs)):
+            verdict, note = NM, "; ".join(x for x in (problem, note) if x)
         judged_on = study
         for other in others if verdict == NM else ():
             got = RULES[c.rule](other, **c.params)
+            if got[1] not in (NM, "not comparable", MACHINE) and scale_problem(other, c, got[2]):
+                continue
             if got[1] != NM:
                 (measured, verdict, envs, note), judged_on = got, other
                 note = "; ".join(x for x in (f"measured in the study {other.path}", note) if x)

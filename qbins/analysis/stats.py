@@ -117,3 +117,46 @@ def significant(test: dict[str, float], alpha: float = 0.05) -> bool | None:
     if test["n"] < MIN_SEEDS_FOR_SIGNIFICANCE or not np.isfinite(test["p"]):
         return None
     return bool(test["p"] < alpha)
+
+
+def paired_mde(n: int, alpha: float = 0.05, power: float = 0.8) -> float:
+    """Minimum detectable effect of a two-sided paired t-test over ``n`` pairs, in d_z units
+    (mean difference / sd of the differences): the d_z at which the test rejects with probability
+    ``power`` at level ``alpha``. Power(d) = P(|T| > t_crit) with T ~ noncentral t(n - 1, d sqrt(n))
+    (Cohen 1988, ch. 2); solved for d."""
+    from scipy.optimize import brentq
+
+    if n < 2:
+        return float("nan")
+    df = n - 1
+    crit = stats.t.ppf(1 - alpha / 2, df)
+
+    def gap(d: float) -> float:
+        nc = d * np.sqrt(n)
+        p = stats.nct.sf(crit, df, nc) + stats.nct.cdf(-crit, df, nc)
+        return (1.0 if not np.isfinite(p) else p) - power  # far in the tail SciPy's nct gives nan: power 1
+
+    return float(brentq(gap, 1e-9, 50.0))
+
+
+def paired_effect_ci(a, b, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean paired difference a - b with its t confidence interval: (mean, lo, hi)."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    if d.size < 2:
+        return float(d.mean()) if d.size else float("nan"), float("nan"), float("nan")
+    half = stats.t.ppf(0.5 + level / 2, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)
+    return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
+
+
+def ratio_ci(a, b, level: float = 0.95, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """mean(a) / mean(b) with a percentile bootstrap CI, a's and b's runs resampled independently
+    (unpaired: two agents' runs). (ratio, lo, hi); one run per side gives a point (lo = hi)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    r = float(a.mean() / b.mean())
+    if a.size < 2 and b.size < 2:
+        return r, r, r
+    rng = np.random.default_rng(seed)
+    ra = a[rng.integers(0, a.size, (n_boot, a.size))].mean(1)
+    rb = b[rng.integers(0, b.size, (n_boot, b.size))].mean(1)
+    lo, hi = np.percentile(ra / rb, [50 * (1 - level), 50 * (1 + level)])
+    return r, float(lo), float(hi)
