@@ -347,8 +347,8 @@ PRESETS.update({env_id: dict(_MUJOCO) for env_id in MUJOCO_IDS})
 
 def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Config:
     """Config for ``agent`` on ``env``: defaults < agent defaults < task preset < ``overrides``."""
-    from qbins.agents import get_agent_spec
     from qbins.envs import canonical_env_id
+    from qbins.registry import get_agent_spec
 
     spec = get_agent_spec(agent)
     env = canonical_env_id(env)
@@ -376,7 +376,7 @@ AUTO_REACH = 4.0  # support_reach of the tasks without a hand-set support (see a
 
 def check_used(spec, cfg: Config, user: dict[str, Any]) -> None:
     """Refuse a user setting that cannot work with this agent; warn about one it ignores."""
-    from qbins.agents import users_of
+    from qbins.registry import users_of
 
     for key, value in user.items():
         if key in ("agent", "env") or spec.uses(key, cfg) or value == config_defaults().get(key, object()):

@@ -220,3 +220,22 @@ def test_importing_a_users_module_is_said(tmp_path):
     )  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "qbins: importing module 'my_tasks' for env 'my_tasks:MyPendulum-v0'" in p.stderr
+
+
+def test_the_readme_example_of_a_users_own_loop_runs():
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    [block] = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "CategoricalCritic(" in b]
+    assert len(block.strip().splitlines()) <= 40
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 (our own README)
+    q = namespace["critic"].q_value(namespace["o"], namespace["actor"](namespace["o"]))
+    assert torch_isfinite(q)
+
+
+def torch_isfinite(x) -> bool:
+    import torch
+
+    return bool(torch.isfinite(x).all())

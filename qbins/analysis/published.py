@@ -1,0 +1,226 @@
+"""Other people's learning curves (the MuJoCo anchors) and qbins's runs beside them.
+
+``docs/references/mujoco-published.csv`` (one row per source, algorithm, task, seed, evaluation
+step) and its provenance ``mujoco-published.json`` (repository, path, commit, seeds, protocol per
+curve set) are built by ``scripts/published_anchors.py`` from the SimbaV2 and TD3 repositories.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from qbins.analysis import stats
+from qbins.errors import QbinsError
+
+PROVENANCE_FIELDS = ("source", "algorithm", "repository", "path", "commit", "seeds", "protocol")
+COLUMNS = ("source", "algorithm", "task", "env", "seed", "step", "value")
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "docs" / "references"
+
+
+def load_published(folder: str | Path = DEFAULT_DIR, name: str = "mujoco-published") -> tuple[pd.DataFrame, list]:
+    """The curves and their provenance; a curve set without a complete provenance, or curves of an
+    algorithm that no provenance names, raise QbinsError naming what is missing."""
+    folder = Path(folder)
+    try:
+        table = pd.read_csv(folder / f"{name}.csv")
+        prov = json.loads((folder / f"{name}.json").read_text())["curves"]
+    except (OSError, ValueError, KeyError) as e:
+        raise QbinsError(f"cannot read the published curves in {str(folder)!r}: {e}") from None
+    missing = [c for c in COLUMNS if c not in table]
+    if missing:
+        raise QbinsError(f"{name}.csv lacks the columns {missing}: needs {', '.join(COLUMNS)}")
+    for p in prov:
+        gap = [f for f in PROVENANCE_FIELDS if not str(p.get(f, "")).strip()]
+        if gap:
+            raise QbinsError(f"{name}.json: curves {p.get('algorithm', '?')!r} lack provenance fields {gap}")
+        if len(str(p["commit"])) != 40:
+            raise QbinsError(f"{name}.json: curves {p['algorithm']!r} name no full commit ({p['commit']!r})")
+    named = {(p["source"], p["algorithm"]) for p in prov}
+    found = set(map(tuple, table[["source", "algorithm"]].drop_duplicates().to_numpy()))
+    if found - named:
+        raise QbinsError(f"{name}.csv has curves without provenance: {sorted(found - named)}")
+    return table, prov
+
+
+def at_step(table: pd.DataFrame, step: int) -> pd.DataFrame:
+    """Per (source, algorithm, task, seed) the evaluation nearest to ``step`` (SimbaV2's SAC evaluates
+    every 16,666 steps: its 100k point is step 99,996), with the step it used."""
+    t = table.assign(gap=(table.step - step).abs())
+    idx = t.groupby(["source", "algorithm", "task", "seed"]).gap.idxmin()
+    return t.loc[idx].drop(columns="gap").reset_index(drop=True)
+
+
+def summary(values) -> dict[str, float]:
+    """Mean, IQM, the bootstrap 95% CI of the mean, and the number of seeds."""
+    v = np.asarray(values, float)
+    lo, hi = stats.bootstrap_ci(v) if v.size > 1 else (float("nan"), float("nan"))
+    return {"mean": float(v.mean()), "iqm": float(stats.iqm(v)), "ci_lo": lo, "ci_hi": hi, "seeds": int(v.size)}
+
+
+def side_by_side(ours: pd.DataFrame, published: pd.DataFrame, step: int) -> pd.DataFrame:
+    """One row per (task, algorithm): qbins's runs (``ours``: columns task, label, value) and the
+    published curves at ``step``, each with mean, IQM, 95% CI and seeds."""
+    rows = []
+    for (task, label), g in ours.groupby(["task", "label"]):
+        rows.append({"task": task, "algorithm": f"qbins {label}", "step": step, **summary(g.value)})
+    pub = at_step(published, step)
+    for (task, source, algorithm), g in pub.groupby(["task", "source", "algorithm"]):
+        used = int(g.step.median())
+        rows.append({"task": task, "algorithm": f"{algorithm} ({source})", "step": used, **summary(g.value)})
+    return pd.DataFrame(rows).sort_values(["task", "algorithm"]).reset_index(drop=True)
+
+
+def normalise(scores: pd.DataFrame, random: dict[str, float], reference: dict[str, float]) -> pd.DataFrame:
+    """Scores rescaled per task: (x - random) / (reference - random): a random policy is 0 and the
+    reference (the published SAC at 1M steps) is 1."""
+    out = scores.copy()
+    lo, hi = out.task.map(random), out.task.map(reference)
+    if lo.isna().any() or hi.isna().any():
+        missing = sorted(set(out.task[lo.isna() | hi.isna()]))
+        raise QbinsError(f"no random or reference score for tasks {missing}")
+    out["value"] = (out.value - lo) / (hi - lo)
+    return out
+
+
+def aggregates(normalised: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """rliable's aggregates over tasks (Agarwal et al. 2021): IQM and optimality gap with stratified
+    bootstrap 95% CIs, from ``{algorithm: (runs, tasks) normalised scores}``."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    def fn(x):
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_optimality_gap(x)])
+
+    point, ci = rly.get_interval_estimates(normalised, fn, reps=reps, random_state=np.random.RandomState(seed))
+    rows = []
+    for alg in normalised:
+        rows.append(
+            {
+                "algorithm": alg,
+                "iqm": point[alg][0],
+                "iqm_lo": ci[alg][0, 0],
+                "iqm_hi": ci[alg][1, 0],
+                "optimality_gap": point[alg][1],
+                "gap_lo": ci[alg][0, 1],
+                "gap_hi": ci[alg][1, 1],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def probability_of_improvement(
+    x: np.ndarray, y: np.ndarray, reps: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """P(X > Y) averaged over tasks (rliable), with its stratified bootstrap 95% CI; (runs, tasks) each."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    point, ci = rly.get_interval_estimates(
+        {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
+    )
+    lo, hi = np.asarray(ci["x,y"], float).ravel()
+    return float(np.asarray(point["x,y"]).ravel()[0]), float(lo), float(hi)
+
+
+def _ours(study_dir: Path) -> pd.DataFrame:
+    """qbins's final returns (the 10-episode test at the end of the budget) per task, label, seed."""
+    from qbins.analysis.load import load_study
+
+    runs = load_study(study_dir).runs
+    return pd.DataFrame(
+        {
+            "task": runs.env.str.split("-").str[0],
+            "env": runs.env,
+            "label": runs.label,
+            "seed": runs.seed,
+            "value": runs.eval_return_mean,
+            "steps": runs.total_steps,
+            "ms_per_step": 1000.0 / runs.learn_steps_per_s,
+            "cpu": runs.get("cpu", pd.Series("", index=runs.index)),
+        }
+    )
+
+
+def _fmt(row) -> str:
+    ci = f"[{row.ci_lo:,.0f}, {row.ci_hi:,.0f}]" if np.isfinite(row.ci_lo) else "-"
+    return f"| {row.task} | {row.algorithm} | {row.step:,} | {row.mean:,.0f} | {row.iqm:,.0f} | {ci} | {row.seeds} |"
+
+
+def mujoco_report(study_dir: str | Path, step: int = 100_000, folder: str | Path = DEFAULT_DIR) -> str:
+    """Markdown: qbins's MuJoCo runs at ``step`` beside the published SAC, TD3 and SimbaV2 curves,
+    normalised aggregates (rliable) where every task has runs, and the cost per step."""
+    published, prov = load_published(folder)
+    meta = json.loads((Path(folder) / "mujoco-published.json").read_text())
+    ours = _ours(Path(study_dir))
+    table = side_by_side(ours, published[published.task.isin(ours.task)], step)
+    lines = [
+        "| task | algorithm | step | mean | IQM | 95% CI of the mean | seeds |",
+        "|---|---|---|---|---|---|---|",
+        *(_fmt(r) for r in table.itertuples()),
+    ]
+    random = meta["random"]["scores"]
+    sac_1m = at_step(published[(published.source == "SimbaV2") & (published.algorithm == "SAC")], 1_000_000)
+    reference = sac_1m.groupby("task").value.mean().to_dict()
+    agg_lines: list[str] = []
+    tasks = sorted(set(ours.task))
+    labels = [lab for lab in sorted(set(ours.label)) if ours[ours.label == lab].task.nunique() == len(tasks)]
+    if len(tasks) >= 1 and labels:
+        norm = normalise(ours[ours.task.isin(tasks)], random, reference)
+        seeds = int(min(norm[norm.label == lab].groupby("task").seed.nunique().min() for lab in labels))
+        mats = {
+            lab: np.stack(
+                [
+                    norm[(norm.label == lab) & (norm.task == t)].sort_values("seed").value.to_numpy()[:seeds]
+                    for t in tasks
+                ],
+                axis=1,
+            )
+            for lab in labels
+        }  # (runs, tasks)
+        agg = aggregates(mats)
+        agg_lines = [
+            f"Normalised per task: (return - random) / (published SAC at 1M - random); random = {random} "
+            f"({meta['random']['protocol']}); published SAC at 1M = "
+            + ", ".join(f"{t} {v:,.0f}" for t, v in reference.items() if t in tasks)
+            + f". Tasks: {', '.join(tasks)}; {seeds} seeds per task.",
+            "",
+            "| agent | IQM | 95% CI | optimality gap | 95% CI |",
+            "|---|---|---|---|---|",
+            *(
+                f"| {r.algorithm} | {r.iqm:.3f} | [{r.iqm_lo:.3f}, {r.iqm_hi:.3f}] | {r.optimality_gap:.3f} | "
+                f"[{r.gap_lo:.3f}, {r.gap_hi:.3f}] |"
+                for r in agg.itertuples()
+            ),
+        ]
+        for other in ("sac", "td3"):
+            if "ce_plus" in mats and other in mats and seeds >= 2:
+                p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
+                agg_lines.append(f"\nP(ce_plus > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
+    cost = ours.groupby(["label", "cpu"]).ms_per_step.mean().reset_index()
+    cost_lines = ["| agent | CPU | ms per learning step (mean over runs) |", "|---|---|---|"]
+    cost_lines += [f"| {r.label} | {r.cpu} | {r.ms_per_step:.1f} |" for r in cost.itertuples()]
+    sources = [f"- {p['algorithm']} ({p['source']}): {p['repository']} `{p['path']}` at {p['commit'][:12]}, "
+               f"{p['seeds']} seeds; {p['protocol']}" for p in prov]  # fmt: skip
+    return "\n".join(
+        [
+            f"### Final return at {step:,} steps beside published curves",
+            "",
+            *lines,
+            "",
+            "Published curves:",
+            *sources,
+            "",
+            "### Aggregates",
+            "",
+            *(agg_lines or ["Not yet: no agent has runs on every task of the study."]),
+            "",
+            "### Cost",
+            "",
+            *cost_lines,
+            "",
+        ]
+    )

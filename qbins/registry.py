@@ -1,0 +1,109 @@
+"""The agent registry as data: each agent's name, source, builder family, default settings, and
+which config keys it reads. A leaf module: ``qbins.config`` (which resolves a config from an agent's
+defaults) and ``qbins.agents`` (which builds agents) both import it, and it imports neither."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from qbins.errors import QbinsError
+
+# Config keys that only one family of critic or actor reads (every other key is read by all agents).
+CATEGORICAL_KEYS = frozenset(
+    {
+        "num_atoms",
+        "v_max",
+        "target",
+        "loss",
+        "hl_gauss_sigma",
+        "twin_reduce",
+        "critic_init",
+        "critic_init_value",
+        "support",
+        "support_reach",
+    }
+)
+GAUSSIAN_KEYS = frozenset({"fusion"})
+DETERMINISTIC_KEYS = frozenset({"exploration", "exploration_noise", "policy_delay", "target_noise", "noise_clip"})
+SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy"})
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    name: str
+    paper: str
+    builder: str  # the family that builds it: classification, td3, ctd4 or sac (qbins.agents.BUILDERS)
+    defaults: dict[str, Any] = field(default_factory=dict)
+    critic: str = "categorical"  # categorical, scalar or gaussian
+    actor: str = "deterministic"  # deterministic or sac
+
+    def uses(self, key: str, cfg: Any = None) -> bool:
+        """Whether this agent reads config ``key`` (given ``cfg``, also the keys one setting switches off)."""
+        own = {"categorical": CATEGORICAL_KEYS, "gaussian": GAUSSIAN_KEYS}.get(self.critic, frozenset())
+        own |= DETERMINISTIC_KEYS if self.actor == "deterministic" else SAC_KEYS
+        if key in (CATEGORICAL_KEYS | GAUSSIAN_KEYS | DETERMINISTIC_KEYS | SAC_KEYS) - own:
+            return False
+        if cfg is not None:
+            off = {
+                "twin_reduce": cfg.n_critics == 1,
+                "hl_gauss_sigma": cfg.target != "hl_gauss",
+                "critic_init_value": cfg.critic_init != "neutral",
+                "support_reach": cfg.support != "auto",
+                "noise_clip": cfg.target_noise == 0,
+            }
+            return not off.get(key, False)
+        return True
+
+
+def users_of(key: str) -> list[str]:
+    """The agents that read config ``key``."""
+    return [name for name, spec in AGENTS.items() if spec.uses(key)]
+
+
+_DELAYED = dict(policy_delay=2, target_noise=0.2, noise_clip=0.5)
+_SINGLE = dict(n_critics=1, policy_delay=1, target_noise=0.0)
+# The recommended classification agent: see README "Agents" and docs/critic-ablation.md.
+RECOMMENDED = dict(
+    target="hl_gauss", n_critics=2, twin_reduce="min", critic_init="neutral", layer_norm=True, **_DELAYED
+)
+AGENTS: dict[str, AgentSpec] = {
+    "ce": AgentSpec("ce", "Kim 2025 (StopRegressing-CE)", "classification", dict(loss="ce", target="c51", **_SINGLE)),
+    "kl": AgentSpec("kl", "Kim 2025 (StopRegressing-KL)", "classification", dict(loss="kl", target="c51", **_SINGLE)),
+    "hlgauss": AgentSpec(
+        "hlgauss",
+        "Farebrother et al. 2024 (Stop Regressing, HL-Gauss)",
+        "classification",
+        dict(loss="ce", target="hl_gauss", **_SINGLE),
+    ),
+    "ce_plus": AgentSpec(
+        "ce_plus",
+        "qbins: HL-Gauss + twin min + smoothing + neutral start + LayerNorm",
+        "classification",
+        dict(loss="ce", **RECOMMENDED),
+    ),
+    "sac": AgentSpec(
+        "sac",
+        "Haarnoja et al. 2018 (SAC v2)",
+        "sac",
+        dict(n_critics=2, policy_delay=1, target_noise=0.0),
+        "scalar",
+        "sac",
+    ),
+    "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", "td3", dict(n_critics=2, **_DELAYED), "scalar"),
+    "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", "ctd4", dict(n_critics=3, **_DELAYED), "gaussian"),
+    # the CTD4 authors' own learning rates (actor 1e-4, critic 1e-3) instead of Table 2's 3e-4
+    "ctd4_authors": AgentSpec(
+        "ctd4_authors",
+        "Valencia et al. 2024 (CTD4, authors' lrs)",
+        "ctd4",
+        dict(n_critics=3, actor_lr=1e-4, critic_lr=1e-3, **_DELAYED),
+        "gaussian",
+    ),
+}
+
+
+def get_agent_spec(name: str) -> AgentSpec:
+    if name not in AGENTS:
+        raise QbinsError(f"unknown agent {name!r}: allowed {', '.join(AGENTS)}")
+    return AGENTS[name]

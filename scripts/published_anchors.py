@@ -1,0 +1,129 @@
+#!/usr/bin/env python
+"""Build docs/references/mujoco-published.{csv,json}: other people's MuJoCo learning curves, with
+their provenance, for qbins's MuJoCo report to stand beside.
+
+Usage: scripts/published_anchors.py SIMBAV2_REPO TD3_REPO [OUT_DIR]
+where the two are clones of github.com/dojeon-ai/SimbaV2 and github.com/sfujim/TD3 (bare or not:
+files are read with `git show COMMIT:PATH`). Only steps <= 1M are kept.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant")
+MAX_STEP = 1_000_000
+
+
+def _git(repo: Path, *args: str) -> bytes:
+    return subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True).stdout
+
+
+def simbav2(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
+    frames, prov = [], []
+    for name, algorithm, protocol in (
+        ("sac", "SAC", "SimbaV2 authors' SAC baseline; deterministic evaluation every 16,666 env steps"),
+        ("simbaV2_utd2", "SimbaV2 (UTD 2)", "SimbaV2, 2 updates per env step; evaluation every 50,000 env steps"),
+    ):
+        path = f"results/baseline/{name}.csv"
+        d = pd.read_csv(io.BytesIO(_git(repo, "show", f"{commit}:{path}")))
+        d = d[(d.metric == "avg_return") & d.env_name.isin([f"{t}-v4" for t in TASKS]) & (d.env_step <= MAX_STEP)]
+        frames.append(
+            pd.DataFrame(
+                dict(
+                    source="SimbaV2",
+                    algorithm=algorithm,
+                    task=d.env_name.str.split("-").str[0],
+                    env=d.env_name,
+                    seed=d.seed.astype(int),
+                    step=d.env_step.astype(int),
+                    value=d.value.astype(float),
+                )
+            )
+        )
+        prov.append(
+            dict(
+                source="SimbaV2",
+                algorithm=algorithm,
+                repository="https://github.com/dojeon-ai/SimbaV2",
+                path=path,
+                commit=commit,
+                seeds=int(d.seed.nunique()),
+                protocol=protocol + "; the value is the mean return of the evaluation episodes (avg_return)",
+            )
+        )
+    return pd.concat(frames), prov
+
+
+def td3(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
+    rows, seeds = [], set()
+    for task in TASKS:
+        for seed in range(10):
+            name = "Walker2d" if task == "Walker2d" else task
+            folder = "Walker" if task == "Walker2d" else task  # the repository's folder name
+            path = f"learning_curves/{folder}/TD3_{name}-v1_{seed}.npy"
+            curve = np.load(io.BytesIO(_git(repo, "show", f"{commit}:{path}")))  # (201,): every 5,000 steps
+            seeds.add(seed)
+            rows += [("TD3", "TD3", task, f"{task}-v1", seed, 5_000 * i, float(v)) for i, v in enumerate(curve)]
+    cols = ["source", "algorithm", "task", "env", "seed", "step", "value"]
+    prov = dict(
+        source="TD3",
+        algorithm="TD3",
+        repository="https://github.com/sfujim/TD3",
+        path="learning_curves/<Task>/TD3_<Task>-v1_<seed>.npy (Walker2d's folder is Walker)",
+        commit=commit,
+        seeds=len(seeds),
+        protocol="the TD3 paper's curves (Fujimoto et al. 2018): OpenAI Gym MuJoCo v1 tasks (not v4), 201 "
+        "evaluations every 5,000 steps, each the mean of 10 episodes without exploration; the first is the "
+        "untrained policy",
+    )
+    return pd.DataFrame(rows, columns=cols), [prov]
+
+
+def random_scores(episodes: int = 10) -> dict:
+    """Mean return of uniformly random actions on each v4 task (seeds 0..episodes-1): the 0 of the
+    normalised scores."""
+    import gymnasium as gym
+
+    scores = {}
+    for task in TASKS:
+        env, total = gym.make(f"{task}-v4"), []
+        for seed in range(episodes):
+            env.reset(seed=seed)
+            env.action_space.seed(seed)
+            ret, done = 0.0, False
+            while not done:
+                _, r, term, trunc, _ = env.step(env.action_space.sample())
+                ret, done = ret + float(r), term or trunc
+            total.append(ret)
+        scores[task] = float(np.mean(total))
+    return {
+        "scores": scores,
+        "protocol": f"{episodes} episodes of uniformly random actions per Gymnasium v4 task, seeds 0-{episodes - 1}, "
+        "measured by qbins (scripts/published_anchors.py)",
+    }
+
+
+def main(argv: list[str]) -> int:
+    simba, fujim = Path(argv[0]), Path(argv[1])
+    out = Path(argv[2]) if len(argv) > 2 else Path("docs/references")
+    a, pa = simbav2(simba, _git(simba, "rev-parse", "HEAD").decode().strip())
+    b, pb = td3(fujim, _git(fujim, "rev-parse", "HEAD").decode().strip())
+    table = pd.concat([a, b], ignore_index=True).sort_values(["source", "algorithm", "task", "seed", "step"])
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "mujoco-published.csv", index=False)
+    meta = {"curves": [*pa, *pb], "random": random_scores()}
+    (out / "mujoco-published.json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"{len(table)} rows; {out}/mujoco-published.csv and .json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

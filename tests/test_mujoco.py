@@ -1,0 +1,53 @@
+"""MuJoCo tasks: presets for every id, a missing MuJoCo named in one line, every agent trains on
+every task (a few hundred steps, tiny networks), the automatic support on tasks without a hand-set one."""
+
+from __future__ import annotations
+
+import pytest
+
+import qbins
+from qbins.agents import AGENTS
+from qbins.config import MUJOCO_IDS, PRESETS
+from qbins.errors import QbinsError
+
+pytest.importorskip("mujoco")
+
+TASKS = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4")
+TINY = dict(
+    steps=300, warmup_steps=100, hidden=(32, 32), batch_size=32, eval_every=0, test_episodes=0, q_episodes=0,
+    threads=1, compile=False, buffer_size=1_000,
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("env", MUJOCO_IDS)
+def test_presets_resolve_for_every_mujoco_id(env):
+    for agent in AGENTS:
+        cfg = qbins.make_config(agent, env)
+        assert (cfg.steps, cfg.warmup_steps, cfg.batch_size, cfg.gamma, cfg.tau) == (1_000_000, 5_000, 256, 0.99, 0.005)
+        assert cfg.actor_lr == cfg.critic_lr == 3e-4
+        categorical = AGENTS[agent].critic == "categorical"
+        assert (cfg.support, cfg.support_reach) == (("auto", 4.0) if categorical else ("fixed", 0.0))
+    assert "v_min" not in PRESETS[env]  # no hand-set support
+
+
+@pytest.mark.parametrize("agent", list(AGENTS))
+@pytest.mark.parametrize("env", TASKS)
+def test_every_agent_trains_on_every_mujoco_task(agent, env):
+    run = qbins.train(agent, env, progress=False, **TINY)
+    assert run.summary["total_steps"] == 300 and run.summary["update_steps"] == 200
+    if AGENTS[agent].critic == "categorical":  # the support was set from the warm-up, in the task's units
+        lo, hi = (float(v) for v in run.agent.critic.atoms[[0, -1]])
+        assert lo < 0 < hi and hi - lo > 10
+
+
+def test_without_mujoco_a_mujoco_id_is_one_line(monkeypatch):
+    import gymnasium as gym
+
+    from qbins import envs
+
+    def missing(*a, **k):
+        raise gym.error.DependencyNotInstalled("No module named 'mujoco'")
+
+    monkeypatch.setattr(envs.gym, "make", missing)
+    with pytest.raises(QbinsError, match=r'MuJoCo is not installed: pip install -e "\.\[mujoco\]"'):
+        envs.make_env("Hopper-v4")
