@@ -99,6 +99,20 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from qbins.analysis.published import mujoco_report
+
+    if not Path(args.study_dir).is_dir():
+        raise QbinsError(f"study directory {args.study_dir!r} does not exist")
+    text = mujoco_report(args.study_dir, args.step)
+    if args.markdown:
+        from qbins import io
+
+        io.write_text(args.markdown, text)
+    print(text)
+    return 0
+
+
 def _study(args: argparse.Namespace) -> int:
     from qbins.config import parse_sets
     from qbins.study import expand, parse_seeds, run_study
@@ -316,6 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
     rr.add_argument("--population", type=int, default=1, metavar="S", help="seeds per process (see study)")
     rr.set_defaults(func=_reproduce)
 
+    cp = sub.add_parser(
+        "compare", help="a MuJoCo study beside the published SAC, TD3 and SimbaV2 curves (tables, rliable aggregates)"
+    )
+    cp.add_argument("study_dir")
+    cp.add_argument("--step", type=int, default=100_000, help="the budget compared (default: %(default)s)")
+    cp.add_argument("--markdown", default=None, help="also write the tables to this Markdown file")
+    cp.set_defaults(func=_compare)
     b = sub.add_parser("bench", help="time qbins agents and SB3 / sbx peers side by side on this machine")
     b.add_argument(
         "--agents",

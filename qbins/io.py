@@ -69,6 +69,14 @@ def write_json(path, obj: Any) -> None:
     _atomic(Path(path), w)
 
 
+def write_text(path, text: str) -> None:
+    def w(tmp):
+        with open(tmp, "w") as fh:
+            fh.write(text)
+
+    _atomic(Path(path), w)
+
+
 def write_csv(path, df: pd.DataFrame) -> None:
     _atomic(Path(path), lambda tmp: df.to_csv(tmp, index=False))
 

@@ -214,7 +214,9 @@ class _Clock:
 
 def _rng_state(env, sampler: torch.Generator) -> dict[str, Any]:
     np_state = np.random.get_state()
+    cuda = torch.cuda.is_available() and torch.cuda.is_initialized()
     return {
+        **({"cuda": torch.cuda.get_rng_state()} if cuda else {}),
         "torch": torch.get_rng_state(),
         "numpy": [np_state[0], torch.as_tensor(np_state[1].astype(np.int64)), *np_state[2:]],
         "sampler": sampler.get_state(),
@@ -225,6 +227,8 @@ def _rng_state(env, sampler: torch.Generator) -> dict[str, Any]:
 
 def _set_rng_state(rng: dict[str, Any], env, sampler: torch.Generator) -> None:
     torch.set_rng_state(rng["torch"])
+    if "cuda" in rng and torch.cuda.is_available():
+        torch.cuda.set_rng_state(rng["cuda"])
     name, keys, *rest = rng["numpy"]
     np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
     sampler.set_state(rng["sampler"])
@@ -451,11 +455,28 @@ def _own_rng(m: _Member):
     if m.rng is None:
         yield
         return
-    torch.set_rng_state(m.rng)
+    _set_torch_rng(m.rng, m.cfg.device)
     try:
         yield
     finally:
-        m.rng = torch.get_rng_state()
+        m.rng = _get_torch_rng(m.cfg.device)
+
+
+def _get_torch_rng(device: str):
+    """The torch RNG state a seed draws from: the CPU generator's, and on CUDA also its device's
+    (exploration noise, target smoothing and SAC's noise are drawn there)."""
+    cpu = torch.get_rng_state()
+    if torch.device(device).type != "cuda":
+        return cpu
+    return (cpu, torch.cuda.get_rng_state(torch.device(device)))
+
+
+def _set_torch_rng(state, device: str) -> None:
+    if isinstance(state, tuple):
+        torch.set_rng_state(state[0])
+        torch.cuda.set_rng_state(state[1], torch.device(device))
+    else:
+        torch.set_rng_state(state)
 
 
 def _member(cfg: Config, out: Path | None, saved, overwrite: bool, resume: bool) -> _Member:
@@ -491,7 +512,7 @@ def _member(cfg: Config, out: Path | None, saved, overwrite: bool, resume: bool)
     m.record = _Recorder(m.state.rows, m.tb)
     if m.saved_episode is None:
         agent.reset_noise()  # (a resumed episode keeps its OU state, saved with the agent)
-    m.rng = torch.get_rng_state()  # its torch stream as its single run has it: seeded, then drawn by init
+    m.rng = _get_torch_rng(cfg.device)  # its torch stream as its single run has it: seeded, then drawn by init
     return m
 
 

@@ -460,3 +460,23 @@ def test_minimum_detectable_effect_against_a_hand_computation():
     mean, lo, hi = stats.paired_effect_ci(A, B)
     half = sps.t.ppf(0.975, 5) * (A - B).std(ddof=1) / np.sqrt(6)
     assert np.isclose(mean, (A - B).mean()) and np.isclose(hi - mean, half) and np.isclose(mean - lo, half)
+
+
+def test_a_range_claim_over_tasks_takes_the_tasks_common_direction():
+    from types import SimpleNamespace
+
+    from qbins.analysis.claims import Claim, evaluate
+
+    claim = Claim(
+        "40-60% cheaper", "t", "m", "reduction", dict(metric="cost", a="ce", b="sac", lo=40.0, hi=60.0), scale={}
+    )
+
+    def study(ce_costs):  # sac costs 1.0 on every task; ce's cost c gives a reduction of 100 (1 - c)
+        rows = [dict(env=e, label="ce", seed=1, cost=c) for e, c in ce_costs.items()]
+        rows += [dict(env=e, label="sac", seed=1, cost=1.0) for e in ce_costs]
+        return SimpleNamespace(runs=pd.DataFrame(rows))
+
+    assert evaluate(study({"A": 0.5, "B": 0.3}), [claim]).verdict[0] == "larger than claimed"  # 50%, 70%
+    assert evaluate(study({"A": 0.5, "B": 0.7}), [claim]).verdict[0] == "smaller than claimed"  # 50%, 30%
+    assert evaluate(study({"A": 0.3, "B": 0.7}), [claim]).verdict[0] == "not reproduced"  # 70%, 30%
+    assert evaluate(study({"A": 0.5, "B": 0.45}), [claim]).verdict[0] == "reproduced"

@@ -239,3 +239,22 @@ def torch_isfinite(x) -> bool:
     import torch
 
     return bool(torch.isfinite(x).all())
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@pytest.mark.skipif(not _cuda(), reason="needs a CUDA GPU")
+def test_cuda_populations_give_each_seed_its_own_device_stream(tmp_path):
+    from qbins.loop import train_population
+
+    kw = dict(steps=400, warmup_steps=100, hidden=(32, 32), batch_size=32, eval_every=0, test_episodes=1)
+    kw.update(q_episodes=1, threads=1, compile=False, device="cuda")
+    cfgs = [qbins.make_config("td3", "Pendulum-v1", seed=s, **kw) for s in (1, 2, 3)]
+    a = train_population([cfgs[0], cfgs[1]], [tmp_path / "a1", tmp_path / "a2"])
+    b = train_population([cfgs[0], cfgs[2]], [tmp_path / "b1", tmp_path / "b3"])
+    assert a[0][0]["eval_return_mean"] == b[0][0]["eval_return_mean"]  # seed 1 does not depend on its neighbour
+    assert_same_run(tmp_path / "a1", tmp_path / "b1")

@@ -38,12 +38,15 @@ class Claim:
     measures: str
     rule: str
     params: dict[str, Any] = field(default_factory=dict)
+    scale: dict[str, Any] | None = None  # the scale it needs, when not the default of its kind (``needs``)
 
     @property
     def needs(self) -> dict[str, Any]:
         """The scale the claim needs: seeds per agent, and for claims about returns, Q-values or
         losses that the agents learned (every run at the paper's budget); for time claims enough
         learning steps per run that compilation and warm-up do not dominate."""
+        if self.scale is not None:
+            return self.scale
         metric = self.params.get("metric")
         if metric in TIME_METRICS:
             return {"seeds": 3, "learn_steps": LEARN_STEPS_FOR_TIME}
@@ -212,8 +215,16 @@ def reduction(study, metric: str, a: str, b: str, lo: float, hi: float = 100.0, 
     note = "; ".join(x for x in (note, *notes) if x)
     if not verdicts:
         return "-", NM, envs, note
-    verdict = verdicts[0] if len(set(verdicts)) == 1 else "not reproduced"
-    if len(set(verdicts)) > 1:
+    kinds = set(verdicts)
+    if len(kinds) == 1:
+        verdict = verdicts[0]
+    elif kinds <= {"reproduced", LARGER}:  # in the claimed direction everywhere, beyond the range somewhere
+        verdict = LARGER
+    elif kinds <= {"reproduced", SMALLER}:
+        verdict = SMALLER
+    else:
+        verdict = "not reproduced"
+    if len(kinds) > 1:
         note = "; ".join(x for x in (f"tasks differ: {', '.join(verdicts)}", note) if x)
     return "; ".join(parts), verdict, envs, note
 
