@@ -258,3 +258,12 @@ def test_cuda_populations_give_each_seed_its_own_device_stream(tmp_path):
     b = train_population([cfgs[0], cfgs[2]], [tmp_path / "b1", tmp_path / "b3"])
     assert a[0][0]["eval_return_mean"] == b[0][0]["eval_return_mean"]  # seed 1 does not depend on its neighbour
     assert_same_run(tmp_path / "a1", tmp_path / "b1")
+
+
+@pytest.mark.slow
+def test_a_task_without_a_preset_learns_with_the_default_automatic_support():
+    import tests.faulty_envs  # noqa: F401  (CustomPendulum-v0: Pendulum without qbins's preset)
+
+    run = qbins.train("ce_plus", "tests.faulty_envs:CustomPendulum-v0", seed=1, steps=10_000, test_episodes=20)
+    assert run.config.support == "auto" and float(run.agent.critic.atoms[-1]) > 1_000  # widened by the reach
+    assert run.summary["eval_return_mean"] >= -250, run.summary  # measured: -134.4 (seed 1, 20 test episodes)
