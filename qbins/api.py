@@ -23,7 +23,7 @@ import numpy as np
 from qbins import io
 from qbins.agents import Agent, build_agent
 from qbins.config import Config, load_config, resolve
-from qbins.envs import make_env
+from qbins.envs import announce_import, make_env
 from qbins.errors import QbinsError
 from qbins.evaluation import evaluate_agent
 from qbins.loop import TEST_SEED_OFFSET, load_into, load_torch
@@ -173,6 +173,7 @@ def resume(run_dir: str | Path, progress: bool | None = False) -> Run:
     if (path / "summary.json").is_file():
         raise QbinsError(f"run directory {str(path)!r} holds a finished run: nothing to resume")
     cfg = load_config(str(path / "config.json"))
+    announce_import(cfg.env, str(path / "config.json"))
     summary, trained = _train(cfg, path, progress=progress, resume=True)
     return Run(cfg, trained, summary, path)
 
@@ -188,6 +189,7 @@ def load(run_dir: str | Path) -> Run:
     ckpt = load_torch(ckpt_path)
     try:
         cfg = Config.from_dict(ckpt["config"]).replace(device="cpu")
+        announce_import(cfg.env, str(ckpt_path))
         agent = build_agent(cfg, int(ckpt["obs_dim"]), int(ckpt["act_dim"]))
         load_into(agent, ckpt)
     except (KeyError, TypeError, RuntimeError, ValueError) as e:

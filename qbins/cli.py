@@ -29,6 +29,9 @@ def _train(args: argparse.Namespace) -> int:
         from qbins.config import load_config
 
         base = load_config(args.config).to_dict()
+        from qbins.envs import announce_import
+
+        announce_import(base["env"], args.config)
         args.agent, args.env = args.agent or base.pop("agent"), args.env or base.pop("env")
         base.pop("agent", None), base.pop("env", None)
         overrides = {**base, **overrides}

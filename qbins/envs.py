@@ -34,9 +34,6 @@ def check_env_id(env_id: str) -> None:
     module, _, name = env_id.rpartition(":")
     try:
         if module:  # gym.make("module:EnvId") imports module, which registers EnvId
-            if module not in sys.modules and not module.startswith("gymnasium"):
-                # importing runs the module's code: say which (a run directory names it in config.json)
-                print(f"qbins: importing module {module!r} for env {env_id!r}", file=sys.stderr, flush=True)
             importlib.import_module(module)
         gym.spec(name)
     except (gym.error.Error, ImportError, ValueError, AssertionError, TypeError) as e:  # TypeError: ".mod:Id"
@@ -45,6 +42,14 @@ def check_env_id(env_id: str) -> None:
             f"unknown env id {env_id!r} ({reason}): allowed any Gymnasium id with a Box action space that "
             f"gym.make accepts, e.g. {', '.join(PAPER_TASKS)} or my_module:MyEnv-v0"
         ) from None
+
+
+def announce_import(env_id: str, source: str) -> None:
+    """Say which module a ``module:EnvId`` task named by ``source`` (a run's config.json) will import:
+    importing runs that module's code, and the run directory may be someone else's."""
+    module = env_id.rpartition(":")[0] if isinstance(env_id, str) else ""
+    if module and module not in sys.modules and not module.startswith("gymnasium"):
+        print(f"qbins: importing module {module!r} for env {env_id!r} (named by {source})", file=sys.stderr, flush=True)
 
 
 def is_mujoco(env_id: str) -> bool:

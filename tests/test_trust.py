@@ -214,12 +214,14 @@ def test_importing_a_users_module_is_said(tmp_path):
         "gym.register(id='MyPendulum-v0', entry_point='gymnasium.envs.classic_control:PendulumEnv', "
         "max_episode_steps=200)\n"
     )
-    p = subprocess.run(
-        [*QBINS, "train", "--env", "my_tasks:MyPendulum-v0", "--dry-run", "--steps", "0"],
-        capture_output=True, text=True, cwd=tmp_path,
-    )  # fmt: skip
+    train = [*QBINS, "train", "--env", "my_tasks:MyPendulum-v0", "--out", "run", *cli_sets(SMALL), "--steps", "300"]
+    p = subprocess.run(train, capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 0 and "importing module" not in p.stderr, p.stderr  # the user named it: no notice
+    p = subprocess.run([*QBINS, "evaluate", "run", "--episodes", "1"], capture_output=True, text=True, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
-    assert "qbins: importing module 'my_tasks' for env 'my_tasks:MyPendulum-v0'" in p.stderr
+    assert (
+        "qbins: importing module 'my_tasks' for env 'my_tasks:MyPendulum-v0' (named by run/checkpoint.pt)" in p.stderr
+    )
 
 
 def test_the_readme_example_of_a_users_own_loop_runs():

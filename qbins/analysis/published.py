@@ -183,7 +183,9 @@ def mujoco_report(study_dir: str | Path, step: int = 100_000, folder: str | Path
         }  # (runs, tasks)
         agg = aggregates(mats)
         agg_lines = [
-            f"Normalised per task: (return - random) / (published SAC at 1M - random); random = {random} "
+            "Normalised per task: (return - random) / (published SAC at 1M - random); random = "
+            + ", ".join(f"{t} {v:,.1f}" for t, v in random.items() if t in tasks)
+            + " "
             f"({meta['random']['protocol']}); published SAC at 1M = "
             + ", ".join(f"{t} {v:,.0f}" for t, v in reference.items() if t in tasks)
             + f". Tasks: {', '.join(tasks)}; {seeds} seeds per task.",
