@@ -162,21 +162,10 @@ def range_verdict(lo_ci: float, hi_ci: float, lo: float, hi: float) -> str:
 
 
 def _pair(study, metric: str, a: str, b: str, env: str) -> tuple[float, float, str]:
-    """Means of ``metric`` for a and b on ``env``. A time is compared only between runs timed on one CPU:
-    the CPU that most of a's and b's runs share; runs timed elsewhere are left out (and said so), and
-    with no CPU in common the pair is not compared (nan)."""
-    if metric not in TIME_METRICS:
-        return _mean(study, metric, a, env), _mean(study, metric, b, env), ""
-    ra, rb = _runs(study, a, env), _runs(study, b, env)
-    ma, mb = _machine(ra), _machine(rb)
-    shared = set(ma) & set(mb)
-    if not shared:
-        cpus = f"{a} on {', '.join(sorted(set(ma)))}, {b} on {', '.join(sorted(set(mb)))}"
-        return float("nan"), float("nan"), f"{env}: timed on different CPUs ({cpus}), not compared"
-    cpu = max(sorted(shared), key=lambda c: int((ma == c).sum() + (mb == c).sum()))
-    left = int((ma != cpu).sum() + (mb != cpu).sum())
-    note = f"{env}: {left} run(s) timed on another CPU than {cpu} left out" if left else ""
-    return float(ra[ma == cpu][metric].mean()), float(rb[mb == cpu][metric].mean()), note
+    """Means of ``metric`` for a and b on ``env`` over the runs ``_pair_runs`` lets be compared
+    (nan when no CPU is shared)."""
+    va, vb, note = _pair_runs(study, metric, a, b, env)
+    return float(va.mean()) if len(va) else float("nan"), float(vb.mean()) if len(vb) else float("nan"), note
 
 
 def _pairs(study, metric: str, a: str, b: str) -> tuple[dict[str, tuple[float, float]], list[str], list[str]]:
