@@ -144,6 +144,7 @@ def _study(args: argparse.Namespace) -> int:
         address=args.address,
         rerun_changed=getattr(args, "rerun_changed", False),
         population=getattr(args, "population", 1),
+        study=args.study,
     )
     print(
         f"study: {len(specs)} runs in {out} ({time.perf_counter() - t0:.0f}s this invocation); index: {out}/results.csv"
@@ -281,7 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(STUDIES),
         default="main",
         help="main (agents as given), ablation (ce / sac+lower bound / ce+lower bound), batch_size, "
-        "critic (each critic option alone), losses (ce agents also with the Wasserstein and Hellinger losses)",
+        "critic (each critic option alone), losses (ce agents also with the Wasserstein and Hellinger losses), "
+        "timing (the paper's methods on its tasks, a fixed 3,000 learning steps each, one worker: the study "
+        "that judges the report's time claims)",
     )
     st.add_argument("--envs", nargs="+", default=None, help="task ids (replace the preset's)")
     st.add_argument("--agents", nargs="+", default=None, help=f"agents (replace the preset's): {', '.join(AGENTS)}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from qbins.envs import make_env
@@ -123,6 +125,24 @@ def cpu_flags() -> str:
     CPUs with one model name (e.g. "AMD EPYC") can differ in them. Empty off Linux."""
     have = set((_cpuinfo("flags") or "").split())
     return " ".join(f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16") if f in have)
+
+
+def machine_load() -> tuple[float, float | None]:
+    """(1-minute load average, tasks runnable right now including this one) of the machine.
+
+    The runnable count (Linux /proc/loadavg, fourth field) is a snapshot with no lag: a run alone on
+    an idle machine reads ~1 (itself) whatever its thread count, since its threads wait between steps
+    where it is sampled; every other job that wants a CPU adds ~1. None where /proc is absent."""
+    try:
+        with open("/proc/loadavg") as fh:
+            fields = fh.read().split()
+        return float(fields[0]), float(fields[3].split("/")[0])
+    except (OSError, IndexError, ValueError):
+        pass
+    try:
+        return float(os.getloadavg()[0]), None
+    except (OSError, AttributeError):
+        return float("nan"), None
 
 
 def code_version() -> str:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import shutil
 import signal
 import sys
@@ -33,7 +34,15 @@ from qbins.buffer import ReplayBuffer
 from qbins.config import Config, check_device_available
 from qbins.envs import dims, make_env
 from qbins.errors import QbinsError
-from qbins.evaluation import code_version, cpu_flags, cpu_model, loss_stability, q_accuracy, run_episodes
+from qbins.evaluation import (
+    code_version,
+    cpu_flags,
+    cpu_model,
+    loss_stability,
+    machine_load,
+    q_accuracy,
+    run_episodes,
+)
 from qbins.fastpath import ThreadShare, decide_compile
 from qbins.functional.categorical import auto_support
 
@@ -200,6 +209,11 @@ class LoopState:
     compile_reason: str | None = None
     precision: str | None = None
     threads: int | None = None  # torch threads when the resume point was written
+    # how busy the machine was while the run learned, sampled at its episode ends (``machine_load``)
+    load_samples: int = 0
+    load_avg_sum: float = 0.0
+    runnable_sum: float = 0.0
+    runnable_samples: int = 0
 
 
 class _Clock:
@@ -714,6 +728,8 @@ def _after_step(m: _Member, clock: _Clock, save: bool) -> None:
         m.record("train", step, state.episode, state.train_time_s, metrics)
         m.buffer.end_episode(m.terminated)
         state.last_return = m.ep.ret
+        if step > cfg.warmup_steps:
+            sample_load(state)
     if cfg.eval_every and step % cfg.eval_every == 0:
         t0 = time.perf_counter()
         metrics = evaluate(cfg, m.agent, m.eval_env, step)
@@ -786,6 +802,29 @@ def set_auto_support(state: LoopState, agent, cfg: Config, step: int, reward: fl
             )
 
 
+def sample_load(state: LoopState) -> None:
+    """Add one sample of the machine's load to the run's (it never touches an RNG or the clock)."""
+    load, runnable = machine_load()
+    state.load_samples += 1
+    state.load_avg_sum += load
+    if runnable is not None:
+        state.runnable_samples += 1
+        state.runnable_sum += runnable
+
+
+def load_summary(state: LoopState) -> dict[str, Any]:
+    """The machine's load while the run learned: the mean 1-minute load average and the mean number of
+    runnable tasks (itself included: ~1 on an otherwise idle machine) over its samples, and the
+    machine's CPU count; None where nothing was sampled."""
+    mean = lambda total, n: total / n if n else None  # noqa: E731
+    return {
+        "load_avg": mean(state.load_avg_sum, state.load_samples),
+        "runnable_avg": mean(state.runnable_sum, state.runnable_samples),
+        "load_samples": state.load_samples,
+        "cpu_count": os.cpu_count(),
+    }
+
+
 def summarise(cfg: Config, state: LoopState, clock: _Clock, agent, eval_env) -> dict[str, Any]:
     """Final test, Q-value accuracy, loss stability and timings: the run's ``summary.json``."""
     wall_train = clock.now()
@@ -811,6 +850,8 @@ def summarise(cfg: Config, state: LoopState, clock: _Clock, agent, eval_env) -> 
     if cfg.q_episodes > 0:
         quality = q_accuracy(agent, eval_env, cfg.q_episodes, cfg.seed + Q_SEED_OFFSET, cfg.gamma)
     quality.update(episode_stats(state.rows))
+    if state.load_samples == 0 and learn_steps > 0:
+        sample_load(state)  # a run with no episode end after its warm-up still says how busy it was
     summary = {
         "agent": cfg.agent,
         "env": cfg.env,
@@ -834,6 +875,7 @@ def summarise(cfg: Config, state: LoopState, clock: _Clock, agent, eval_env) -> 
         "cpu_flags": cpu_flags(),
         "qbins_version": code_version(),
         "torch_threads": torch.get_num_threads(),
+        **load_summary(state),
     }
     if agent.n_updates == 0:
         msg = f"no gradient update happened: the run ended after {total_steps} steps, within the warm-up"

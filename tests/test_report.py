@@ -8,6 +8,7 @@ import pytest
 from scipy import stats as sps
 
 from qbins.analysis import stats
+from qbins.analysis.claims import NM
 from qbins.analysis.load import load_study
 from qbins.analysis.report import claims, make_report
 from qbins.config import resolve
@@ -38,9 +39,10 @@ def test_iqm_ci_and_significance_rules():
     assert stats.significant({"n": 6, "p": 0.2}) is False
 
 
-def fabricate(root, labels, seeds=range(1, 7), episodes=100, total_steps=20_000):
+def fabricate(root, labels, seeds=range(1, 7), episodes=100, total_steps=20_000, studies=("main",)):
     """A study directory written by hand: ce is 70% faster per episode than sac, with known params;
-    by default at the paper's budget (100 episodes), so that claims about learning are judged."""
+    by default at the paper's budget (100 episodes), so that claims about learning are judged; a
+    ``studies`` with "timing" makes it a timing study (its time claims are judged)."""
     rng = np.random.default_rng(0)
     facts = {
         "ce": dict(t=0.3, params=147_252, ret=-150.0, sps=250.0, qsd=0.1),
@@ -90,10 +92,11 @@ def fabricate(root, labels, seeds=range(1, 7), episodes=100, total_steps=20_000)
                 )
             )
     pd.DataFrame(rows).to_csv(root / "results.csv", index=False)
+    (root / "study.json").write_text(json.dumps({"runs": [], "executor": "local", "studies": list(studies)}))
 
 
 def test_claims_on_a_synthetic_study_with_known_answers(tmp_path):
-    fabricate(tmp_path, ["ce", "kl", "sac", "ctd4"])
+    fabricate(tmp_path, ["ce", "kl", "sac", "ctd4"], studies=("main", "timing"))
     c = claims(load_study(tmp_path)).set_index("claim")
     row = c.loc["CE needs 40-60% less training time than SAC (per episode)"]
     assert row.measured == "Pendulum-v1: 70.0% less" and row.verdict == "larger than claimed"  # not in 40-60
@@ -317,10 +320,10 @@ def test_table2_fills_keys_older_runs_lack_and_blanks_categorical_fields_of_othe
     assert t.loc["sac", ["num_atoms", "loss", "target"]].tolist() == ["-", "-", "-"]
 
 
-def test_times_are_compared_only_between_runs_timed_on_one_cpu():
+def test_times_are_compared_only_between_runs_timed_in_like_conditions():
     from types import SimpleNamespace
 
-    from qbins.analysis.claims import Claim, evaluate
+    from qbins.analysis.claims import Claim, evaluate, timing_group
 
     claim = Claim("A is 50% cheaper", "t", "m", "reduction", dict(metric="s_per_step", a="ce", b="sac", lo=40.0))
     # ce: 3 runs on X at 1 s/step, 2 on Y at 100 s/step; sac: 3 runs on X at 2 s/step
@@ -330,17 +333,40 @@ def test_times_are_compared_only_between_runs_timed_on_one_cpu():
             "label": ["ce"] * 5 + ["sac"] * 3,
             "seed": [1, 2, 3, 4, 5, 1, 2, 3],
             "cpu": ["X", "X", "X", "Y", "Y", "X", "X", "X"],
+            "cpu_flags": "avx2",
+            "compiled": True,
+            "torch_threads": 1,
+            "precision_used": "fp32",
+            "population_size": 1,
+            "qbins_version": "0.1.0+abc",
+            "runnable_avg": 1.1,
+            "update_steps": 3000,
             "s_per_step": [1.0, 1.0, 1.0, 100.0, 100.0, 2.0, 2.0, 2.0],
         }
     )
-    row = evaluate(SimpleNamespace(runs=runs), [claim]).iloc[0]
+    timing = lambda r: SimpleNamespace(runs=r, studies=("timing",))  # noqa: E731
+    assert timing_group(runs).iloc[0] == "X [avx2], compiled, 1 thread(s), fp32, population 1, qbins 0.1.0+abc, quiet"
+    row = evaluate(timing(runs), [claim]).iloc[0]
     assert row.measured == "Pendulum-v1: 50.0% less" and row.verdict == "reproduced"
-    assert row.note == "Pendulum-v1: 2 run(s) timed on another CPU than X left out"
-    # no CPU in common: not compared; a run without a recorded CPU counts as its own machine
-    apart = runs.assign(cpu=["Y"] * 5 + [np.nan] * 3)
-    row = evaluate(SimpleNamespace(runs=apart), [claim]).iloc[0]
+    assert row.note.startswith("Pendulum-v1: 2 run(s) timed in other conditions than the compared ones (X [avx2]")
+    # one CPU model, unlike conditions: ce's fast runs eager on 2 threads, sac compiled on 1: never compared
+    unlike = runs[runs.cpu == "X"].assign(compiled=[False] * 3 + [True] * 3, torch_threads=[2] * 3 + [1] * 3)
+    row = evaluate(timing(unlike), [claim]).iloc[0]
     assert row.verdict == "not measurable at this scale" and row.measured == "-"
-    assert row.note == "Pendulum-v1: timed on different CPUs (ce on Y, sac on unrecorded), not compared"
+    assert row.note == "Pendulum-v1: no runs of ce and sac timed in like conditions (not compared)"
+    # like conditions but the machine was busy (another job runnable at every sample): never compared
+    busy = runs[runs.cpu == "X"].assign(runnable_avg=[1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
+    row = evaluate(timing(busy), [claim]).iloc[0]
+    assert row.verdict == "not measurable at this scale"
+    assert (
+        row.note
+        == "Pendulum-v1: no runs of ce and sac timed in like conditions (3 timed on a busy machine; not compared)"
+    )
+    # a grid (not a timing study): its times are context, the verdict waits for a timing study
+    row = evaluate(SimpleNamespace(runs=runs), [claim]).iloc[0]
+    assert row.verdict == "not measurable at this scale" and row.measured == "Pendulum-v1: 50.0% less"
+    assert row.note.startswith("time claims are judged on a timing study (`qbins study --study timing`")
+    apart = runs.assign(cpu=["Y"] * 5 + [np.nan] * 3)
     # returns and parameter counts are not times: every run counts
     params = Claim("fewer", "t", "m", "reduction", dict(metric="params", a="ce", b="sac", lo=0.0, unit="fewer"))
     row = evaluate(SimpleNamespace(runs=apart.assign(params=[1.0] * 5 + [4.0] * 3)), [params]).iloc[0]
@@ -351,7 +377,7 @@ def test_a_claim_the_study_cannot_measure_is_judged_on_an_also_study(tmp_path, c
     from qbins.cli import main
 
     fabricate(tmp_path / "main", ["ce", "sac"])
-    fabricate(tmp_path / "losses", ["ce", "sac"])  # sac's rows stand in for a loss variant of ce
+    fabricate(tmp_path / "losses", ["ce", "sac"], studies=("timing",))  # sac's rows stand in for a loss variant
     r = pd.read_csv(tmp_path / "losses" / "results.csv")
     r.loc[r.label == "sac", "label"] = "ce_hellinger"
     r.loc[r.label == "ce_hellinger", "learn_steps_per_s"] = 250.0 / 1.2  # 20% more time per step than ce
@@ -365,9 +391,9 @@ def test_a_claim_the_study_cannot_measure_is_judged_on_an_also_study(tmp_path, c
     both = claims(load_study(tmp_path / "main"), (load_study(tmp_path / "losses"),)).set_index("claim")
     assert both.loc[hel].measured == "Pendulum-v1: +20.0%" and both.loc[hel].verdict == "reproduced"
     assert both.loc[hel].note.startswith(f"measured in the study {tmp_path / 'losses'}")
-    # claims the main study measures stay its own
+    # claims the main study measures stay its own; its times (no timing study has sac) are context only
     step = "CE needs 40-60% less training time than SAC (per step)"
-    assert both.loc[step].note == "" and both.loc[step].measured == "Pendulum-v1: 60.0% less"
+    assert both.loc[step].measured == "Pendulum-v1: 60.0% less" and both.loc[step].verdict == NM
     args = ["report", str(tmp_path / "main"), "--also", str(tmp_path / "losses"), "--out", str(tmp_path / "r")]
     assert main(args) == 0
     table = pd.read_csv(tmp_path / "r" / "tables" / "claims.csv").set_index("claim")

@@ -49,7 +49,7 @@ class Claim:
             return self.scale
         metric = self.params.get("metric")
         if metric in TIME_METRICS:
-            return {"seeds": 3, "learn_steps": LEARN_STEPS_FOR_TIME}
+            return {"seeds": 3, "learn_steps": LEARN_STEPS_FOR_TIME, "timing": True}
         if str(metric).startswith("params"):
             return {}
         if self.rule in ("best", "significant", "equal", "solves"):  # these rules count their own seeds
@@ -57,7 +57,7 @@ class Claim:
         return {"seeds": 5, "learned": True}
 
 
-LEARN_STEPS_FOR_TIME = 5_000
+LEARN_STEPS_FOR_TIME = 3_000  # the timing study's fixed learning steps (compilation and warm-up are off the clock)
 PAPER_EPISODES = 100  # the paper's budget: 100 training episodes per task (spec; README)
 
 
@@ -81,6 +81,11 @@ def scale_problem(study, claim: Claim, envs: list[str] | None) -> str:
     r = r[r.label.isin(labels)] if labels else r
     if r.empty or not needs:
         return ""
+    if needs.get("timing") and "timing" not in getattr(study, "studies", ()):
+        return (
+            "time claims are judged on a timing study (`qbins study --study timing`: one worker, nothing else "
+            "running, one sitting); this study's times are context"
+        )
     seeds = int(r.groupby(["env", "label"]).seed.nunique().min())
     if seeds < needs.get("seeds", 0):
         return f"needs >= {needs['seeds']} seeds per agent (has {seeds})"
@@ -124,20 +129,64 @@ def _machine(runs: pd.DataFrame) -> pd.Series:
     return runs.cpu.where(runs.cpu.notna(), "unrecorded").astype(str)
 
 
+BUSY_RUNNABLE = 0.5  # more runnable tasks than the run's own threads + this, on average: the machine was busy
+TIMING_KEYS = ("cpu", "cpu_flags", "compiled", "torch_threads", "precision_used", "population_size", "qbins_version")
+
+
+def machine_state(runs: pd.DataFrame) -> pd.Series:
+    """'quiet', 'busy' or 'load unrecorded' per run: busy when the mean number of runnable tasks at its
+    episode ends (``runnable_avg``, itself included) exceeds its torch threads by more than
+    ``BUSY_RUNNABLE``, i.e. another job wanted a CPU about half the time or more."""
+    if "runnable_avg" not in runs:
+        return pd.Series("load unrecorded", index=runs.index)
+    threads = runs.torch_threads.fillna(1) if "torch_threads" in runs else 1
+    busy = runs.runnable_avg > threads + BUSY_RUNNABLE
+    state = pd.Series(np.where(busy, "busy", "quiet"), index=runs.index)
+    return state.where(runs.runnable_avg.notna(), "load unrecorded")
+
+
+def timing_group(runs: pd.DataFrame) -> pd.Series:
+    """The conditions each run was timed in, as one label: CPU model and flags, compiled or eager, torch
+    threads, precision, population size, qbins version and whether the machine was busy. Times are
+    compared only within one group (``_pair_runs``)."""
+
+    def col(name: str) -> pd.Series:
+        if name not in runs:
+            return pd.Series("?", index=runs.index)
+        return runs[name].astype(object).where(runs[name].notna(), "?").astype(str)
+
+    cpu = _machine(runs)
+    flags = col("cpu_flags").replace({"": "no listed flags", "?": "flags unrecorded"})
+    compiled = col("compiled").map({"True": "compiled", "False": "eager", "1": "compiled", "0": "eager"}).fillna("?")
+    threads = col("torch_threads").str.replace(r"\.0$", "", regex=True)
+    size = col("population_size").replace({"?": "1"}).str.replace(r"\.0$", "", regex=True)
+    return (
+        cpu + " [" + flags + "], " + compiled + ", " + threads + " thread(s), " + col("precision_used")
+        + ", population " + size + ", qbins " + col("qbins_version") + ", " + machine_state(runs)
+    )  # fmt: skip
+
+
 def _pair_runs(study, metric: str, a: str, b: str, env: str) -> tuple[pd.Series, pd.Series, str]:
-    """The values of ``metric`` for a's and b's runs on ``env`` that may be compared (times: one CPU)."""
+    """The values of ``metric`` for a's and b's runs on ``env`` that may be compared. Times: only runs
+    timed in like conditions (``timing_group``), never on a busy machine: the shared group with the
+    most runs; the note says how many runs were left out and why."""
     ra, rb = _runs(study, a, env), _runs(study, b, env)
     if metric not in TIME_METRICS:
         return ra[metric], rb[metric], ""
-    ma, mb = _machine(ra), _machine(rb)
-    shared = set(ma) & set(mb)
+    ga, gb = timing_group(ra), timing_group(rb)
+    busy = int((machine_state(ra) == "busy").sum() + (machine_state(rb) == "busy").sum())
+    shared = {g for g in set(ga) & set(gb) if not g.endswith(", busy")}
     if not shared:
-        cpus = f"{a} on {', '.join(sorted(set(ma)))}, {b} on {', '.join(sorted(set(mb)))}"
-        return ra[metric].iloc[:0], rb[metric].iloc[:0], f"{env}: timed on different CPUs ({cpus}), not compared"
-    cpu = max(sorted(shared), key=lambda c: int((ma == c).sum() + (mb == c).sum()))
-    left = int((ma != cpu).sum() + (mb != cpu).sum())
-    note = f"{env}: {left} run(s) timed on another CPU than {cpu} left out" if left else ""
-    return ra[ma == cpu][metric], rb[mb == cpu][metric], note
+        why = f"{busy} timed on a busy machine; " if busy else ""
+        note = f"{env}: no runs of {a} and {b} timed in like conditions ({why}not compared)"
+        return ra[metric].iloc[:0], rb[metric].iloc[:0], note
+    group = max(sorted(shared), key=lambda g: int((ga == g).sum() + (gb == g).sum()))
+    left = int((ga != group).sum() + (gb != group).sum())
+    note = ""
+    if left:
+        why = f", {busy} of them on a busy machine" if busy else ""
+        note = f"{env}: {left} run(s) timed in other conditions than the compared ones ({group}) left out{why}"
+    return ra[ga == group][metric], rb[gb == group][metric], note
 
 
 def change_text(ratio: float, unit: str = "less") -> str:

@@ -19,6 +19,7 @@ class Study:
     configs: pd.DataFrame  # one row per finished run: its resolved config
     metrics: pd.DataFrame  # long: env, label, seed + metrics.csv columns
     failed: pd.DataFrame
+    studies: tuple[str, ...] = ()  # the named studies (``qbins study --study``) that made it, from study.json
 
 
 def load_study(path: str | Path) -> Study:
@@ -42,4 +43,9 @@ def load_study(path: str | Path) -> Study:
         m.insert(0, "label", row.label)
         m.insert(0, "env", row.env)
         metrics.append(m)
-    return Study(path, ok, pd.DataFrame(configs), pd.concat(metrics, ignore_index=True), failed)
+    studies: tuple[str, ...] = ()
+    try:
+        studies = tuple(json.loads((path / "study.json").read_text()).get("studies", ()))
+    except (OSError, ValueError, AttributeError):
+        pass
+    return Study(path, ok, pd.DataFrame(configs), pd.concat(metrics, ignore_index=True), failed, studies)

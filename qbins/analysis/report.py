@@ -138,11 +138,14 @@ def to_html(blocks: list[Block], title: str) -> str:
 def add_derived(study: Study) -> Study:
     """Per-run measures the report judges claims on: seconds per training step (after the warm-up,
     evaluation and compilation excluded; a population's S seeds share its wall clock, so a seed's
-    step costs 1/S of the population's) and the volatility of the per-episode mean Q estimate."""
+    step costs 1/S of the population's, and so does its episode) and the volatility of the per-episode
+    mean Q estimate."""
     r = study.runs.copy()
+    size = r["population_size"].fillna(1) if "population_size" in r else 1
     if "learn_steps_per_s" in r:
-        size = r["population_size"].fillna(1) if "population_size" in r else 1
         r["s_per_step"] = 1.0 / (r["learn_steps_per_s"] * size)
+    if "train_time_per_episode_s" in r:  # summary.json keeps the population's wall clock per episode
+        r["train_time_per_episode_s"] = r["train_time_per_episode_s"] / size
     q = study.metrics[(study.metrics.split == "train") & (study.metrics.metric == "q_mean")]
     vol = q.groupby(["env", "label", "seed"]).value.apply(volatility).rename("q_volatility")
     r = r.drop(columns=[c for c in ("q_volatility",) if c in r]).merge(

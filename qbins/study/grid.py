@@ -111,9 +111,44 @@ def _losses(agents, env):
     return out
 
 
+# The timing study: the paper's time claims judged like for like. Every paper method on every paper
+# task and, on Pendulum, ce with the paper's two costlier losses (its claims 3.5.3), each for the same
+# fixed number of learning steps after the paper preset's warm-up, no evaluation during training and
+# no final test (evaluation is excluded from the clock anyway); compiled and on one thread as the
+# grids run. It is run with one worker on an otherwise idle machine in one sitting (``run_study``
+# refuses more workers or a population); each summary records how busy the machine was.
+TIMING_LEARN_STEPS = 3_000
+TIMING_WARMUP = 1_000
+TIMING_SETS = dict(
+    steps=TIMING_WARMUP + TIMING_LEARN_STEPS,
+    warmup_steps=TIMING_WARMUP,
+    episodes=0,
+    eval_every=0,
+    test_episodes=0,
+    q_episodes=0,
+)
+TIMING_AGENTS = ("ce", "kl", "sac", "ctd4")  # the paper's methods (td3 has no time claim; add it with --agents)
+
+
+def _timing(agents, env):
+    return _losses(agents, env) if env == "Pendulum-v1" else _main(agents, env)
+
+
 # what a named study runs when no --preset is given
-STUDY_DEFAULTS = {"critic": dict(envs=tuple(CRITIC_BUDGETS), seeds=(1, 2, 3, 4, 5))}
-STUDIES = {"main": _main, "ablation": _ablation, "batch_size": _batch_size, "critic": _critic, "losses": _losses}
+STUDY_DEFAULTS = {
+    "critic": dict(envs=tuple(CRITIC_BUDGETS), seeds=(1, 2, 3, 4, 5)),
+    "timing": dict(
+        envs=PAPER_TASKS, agents=TIMING_AGENTS, seeds=(1, 2, 3), sets=dict(**TIMING_SETS, compile=True, threads=1)
+    ),
+}
+STUDIES = {
+    "main": _main,
+    "ablation": _ablation,
+    "batch_size": _batch_size,
+    "critic": _critic,
+    "losses": _losses,
+    "timing": _timing,
+}
 
 
 @dataclass(frozen=True)
@@ -166,6 +201,8 @@ def expand(
         raise QbinsError(f"unknown study {study!r}: allowed {', '.join(STUDIES)}")
     if preset is not None and preset not in PRESETS:
         raise QbinsError(f"unknown preset {preset!r}: allowed {', '.join(PRESETS)}")
+    if preset is not None and study == "timing":
+        raise QbinsError(f"--preset {preset} is not allowed with --study timing: it has its own fixed budget")
     base = PRESETS.get(preset, {}) if preset else STUDY_DEFAULTS.get(study, {})
     envs = tuple(envs) if envs else base.get("envs")
     if not envs:

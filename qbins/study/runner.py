@@ -318,17 +318,22 @@ def _write_index(out: Path, rows: dict[str, dict[str, Any]], order: list[RunSpec
     io.write_csv(out / "results.csv", table)
 
 
-def _write_study_json(out: Path, specs: list[RunSpec], executor: str) -> None:
-    """``study.json``: every run this directory's invocations asked for (later ones win per run)."""
+def _write_study_json(out: Path, specs: list[RunSpec], executor: str, study: str = "main") -> None:
+    """``study.json``: every run this directory's invocations asked for (later ones win per run) and
+    the named studies they ran (``studies``: the report judges time claims only on a timing study)."""
     runs: dict[str, dict[str, Any]] = {}
+    studies: list[str] = []
     try:
-        for r in io.read_json(out / "study.json").get("runs", []):
+        previous = io.read_json(out / "study.json")
+        studies = [str(x) for x in previous.get("studies", [])]
+        for r in previous.get("runs", []):
             runs[RunSpec(r["env"], r["label"], r["agent"], r["seed"]).name] = r
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass
     for s in specs:
         runs[s.name] = asdict(s)
-    io.write_json(out / "study.json", {"runs": list(runs.values()), "executor": executor})
+    index = {"runs": list(runs.values()), "executor": executor, "studies": list(dict.fromkeys([*studies, study]))}
+    io.write_json(out / "study.json", index)
 
 
 def _local(todo: list[list[RunSpec]], out: Path, workers: int):
@@ -466,6 +471,7 @@ def run_study(
     progress: bool | None = None,
     rerun_changed: bool = False,
     population: int = 1,
+    study: str = "main",
 ) -> StudyResult:
     """Run every spec not yet finished; write ``out/study.json`` and ``out/results.csv``.
 
@@ -474,7 +480,7 @@ def run_study(
     with other settings are refused (QbinsError) unless ``rerun_changed``."""
     if executor not in EXECUTORS:
         raise QbinsError(f"unknown executor {executor!r}: allowed {', '.join(EXECUTORS)}")
-    workers = workers or mp.cpu_count()
+    workers = workers or (1 if study == "timing" else mp.cpu_count())
     group_populations([], population)  # checks the size
     if workers < 1:
         raise QbinsError(f"--workers {workers} is invalid: must be a positive integer")
@@ -483,14 +489,19 @@ def run_study(
         raise QbinsError(f"study directory {str(out)!r} is a file: give a directory")
     changed = check_settings(specs, out, rerun_changed) if out.is_dir() else []
     out.mkdir(parents=True, exist_ok=True)
+    if study == "timing" and (workers != 1 or population != 1):
+        got = f"--workers {workers}" if workers != 1 else f"--population {population}"
+        raise QbinsError(f"the timing study times one run at a time on an otherwise idle machine: {got} is not allowed")
     with study_lock(out):
         for spec in changed:
             shutil.rmtree(spec.path(out))
-        return _run_locked(specs, out, executor, workers, address, progress, population)
+        return _run_locked(specs, out, executor, workers, address, progress, population, study)
 
 
-def _run_locked(specs, out: Path, executor: str, workers: int, address, progress, population=1) -> StudyResult:
-    _write_study_json(out, specs, executor)
+def _run_locked(
+    specs, out: Path, executor: str, workers: int, address, progress, population=1, study: str = "main"
+) -> StudyResult:
+    _write_study_json(out, specs, executor, study)
     previous = _previous_index(out, specs)
     rows: dict[str, dict[str, Any]] = {}
     todo = []
