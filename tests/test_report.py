@@ -10,7 +10,7 @@ from scipy import stats as sps
 from qbins.analysis import stats
 from qbins.analysis.claims import NM
 from qbins.analysis.load import load_study
-from qbins.analysis.report import claims, make_report
+from qbins.analysis.report import claims, group_ce_kl, make_report
 from qbins.config import resolve
 from qbins.study import expand, run_study
 from tests.helpers import TINY_RUN
@@ -156,7 +156,14 @@ def test_report_files_on_a_fabricated_study(tmp_path):
     fabricate(tmp_path / "s", ["ce", "sac", "ctd4"])
     md = make_report(tmp_path / "s", tmp_path / "r")
     text = md.read_text()
-    assert "Claims of the paper" in text and "Table 2" in text
+    assert "Table 2" in text
+    # one screen first: the verdicts before any figure, the claims in full after the figures
+    summary, first_figure, full = (text.index(x) for x in ("Summary: the paper's claims", "![", "Claims in full"))
+    assert summary < first_figure < full
+    # KL is judged on ce's runs: a KL claim that reads as a CE claim with the same result is one CE/KL row
+    assert "| CE/KL needs 40-60% less training time than SAC (per step) |" in text
+    assert "| KL needs" not in text and "| KL has about" not in text
+    assert "judged on ce's runs: KL and CE have identical gradients (tested)" not in text  # said once, not per row
     # the fabricated summaries record no speed settings: the configs' values are counted instead
     assert "precision: fp32 (18 runs); device: cpu (18 runs)" in text
     assert "population size: not recorded (18 runs)" in text
@@ -178,10 +185,13 @@ def test_report_files_on_a_fabricated_study(tmp_path):
         assert len(pd.read_csv(tmp_path / "r" / "tables" / f"{t}.csv")) > 0
     html = (tmp_path / "r" / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(kinds)
-    verdicts = pd.read_csv(tmp_path / "r" / "tables" / "claims.csv").verdict.value_counts()
-    # only the verdict column is coloured (a note that starts with "reproduced when ..." is not)
-    assert html.count("class='reproduced'") == verdicts.get("reproduced", 0) > 0
-    assert html.count("class='not-reproduced'") == verdicts.get("not reproduced", 0) > 0
+    table = pd.read_csv(tmp_path / "r" / "tables" / "claims.csv")  # every claim, KL's rows too
+    assert table.claim.str.startswith("KL needs").sum() == 4
+    verdicts = group_ce_kl(table).verdict.value_counts()
+    # only the verdict column is coloured (a note that starts with "reproduced when ..." is not), in the
+    # summary and in the full table
+    assert html.count("class='reproduced'") == 2 * verdicts.get("reproduced", 0) > 0
+    assert html.count("class='not-reproduced'") == 2 * verdicts.get("not reproduced", 0) > 0
 
 
 def test_report_on_real_study_runs(tmp_path):

@@ -11,6 +11,7 @@ import base64
 import html
 import os
 import platform
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -369,27 +370,31 @@ def _machines_text(study: Study, extra: tuple[Study, ...] = ()) -> str:
     )
 
 
-def make_report(
-    study_dir: str | Path,
-    out: str | Path,
-    markdown_copy: str | Path | None = None,
-    title: str = "qbins reproduction report: Kim 2025, classification critics",
-    also: tuple[str | Path, ...] = (),
-) -> Path:
-    """Write the report of ``study_dir`` to ``out``; returns the path of report.md.
+def group_ce_kl(table: pd.DataFrame) -> pd.DataFrame:
+    """The claims table with each KL claim that reads as a CE claim with the same measurement and
+    verdict folded into it ("CE/KL needs ..."): the two have identical gradients and KL is judged on
+    ce's runs, so the pair is one finding. The note that says so is stated once, not per row."""
+    t = table.copy()
+    t["note"] = t.note.map(lambda n: "; ".join(x for x in str(n).split("; ") if x and x != claims_mod.KL_NOTE))
+    by_text = {row.claim: i for i, row in t.iterrows()}
+    drop = []
+    for i, row in t.iterrows():
+        twin = re.sub(r"\bKL\b", "CE", row.claim)
+        j = by_text.get(twin)
+        if twin == row.claim or j is None:
+            continue
+        ce = t.loc[j]
+        if (ce.measured, ce.verdict) == (row.measured, row.verdict):
+            t.loc[j, "claim"] = re.sub(r"^CE\b", "CE/KL", ce.claim)
+            drop.append(i)
+    return t.drop(index=drop).reset_index(drop=True)
 
-    ``markdown_copy``: also write the Markdown there, with figure links relative to it
-    (how ``docs/reproduction.md`` is made). ``also``: further study directories; a claim that
-    ``study_dir`` cannot measure is judged on the first of them that can (e.g. the loss-cost claims on
-    a study that timed ce and its loss variants on one machine); their runs appear nowhere else.
-    """
-    study = add_derived(load_study(study_dir))
-    extra = tuple(add_derived(load_study(p)) for p in also)
-    out = Path(out)
-    figdir, tabdir = out / "figures", out / "tables"
-    tabdir.mkdir(parents=True, exist_ok=True)
-    palette = colours(list(dict.fromkeys(study.runs.label)))
-    tables = {
+
+SUMMARY_COLUMNS = ["claim", "verdict", "measured"]
+
+
+def _tables(study: Study, extra: tuple[Study, ...]) -> dict[str, pd.DataFrame]:
+    return {
         "table2_hyperparameters": table2(study),
         "table3_comparison": table3(study),
         "final_return": final_returns(study),
@@ -399,27 +404,35 @@ def make_report(
         "time_per_step": time_per_step(study),
         "solved": solved_table(study),
     }
-    for name, df in tables.items():
-        io.write_csv(tabdir / f"{name}.csv", df)
 
-    blocks = [
+
+def _summary_blocks(study: Study, tables: dict[str, pd.DataFrame], title: str) -> list[Block]:
+    """One screen first: what the study is, and per claim (CE and KL as one) its verdict and number."""
+    grouped = group_ce_kl(tables["claims"])
+    counts = grouped.verdict.value_counts()
+    tally = ", ".join(f"{n} {v}" for v, n in counts.items())
+    return [
         Block("h1", title),
         Block(
             "p",
             f"Study: {study.path}. {len(study.runs)} finished runs, {len(study.failed)} failed. "
             f"Scale: {_scale(study)}. Every number below is computed from the study's files.",
         ),
-    ]
-    blocks += [
-        Block("h2", "Claims of the paper and our verdicts"),
+        Block("h2", "Summary: the paper's claims and our verdicts"),
         Block(
             "p",
-            "Verdicts hold at the scale stated; 'not measurable at this scale' means the study lacks the "
-            "tasks, agents or seeds (>= 5 for any significance call) the claim needs.",
+            f"{len(grouped)} claims: {tally}. CE and KL have identical gradients (tested), so KL's claims are "
+            "judged on ce's runs and a CE/KL row is one finding. Verdicts hold at the scale stated; 'not "
+            "measurable at this scale' means the study lacks the tasks, agents, seeds or learning the claim "
+            f"needs. {claims_mod.RANGE_RULE[0].upper()}{claims_mod.RANGE_RULE[1:]}. The full table with what "
+            "each claim measures and why follows the figures.",
         ),
-        Block("table", tables["claims"]),
+        Block("table", grouped[SUMMARY_COLUMNS]),
     ]
-    blocks += [
+
+
+def _result_blocks(tables: dict[str, pd.DataFrame]) -> list[Block]:
+    return [
         Block("h2", "Final return per task (deterministic policy, test episodes)"),
         Block("table", tables["final_return"], "mean, sd, IQM and 95% percentile-bootstrap CI over seeds"),
         Block("h2", "Training time per step and per episode"),
@@ -428,8 +441,8 @@ def make_report(
             tables["time_per_step"],
             "ms per training step after the warm-up (evaluation and compilation excluded) and s per learning "
             "episode, means over the seeds timed on each CPU, with the ratio to SAC's runs on the same task and "
-            "CPU; claims about training time are judged per step, since episode length depends on the policy on "
-            "every task but Pendulum",
+            "CPU; shown as context: the time claims are judged on a timing study (like conditions, an idle "
+            "machine) and per step, since episode length depends on the policy on every task but Pendulum",
         ),
         Block("h2", "Table 3: comparison"),
         Block("table", tables["table3_comparison"], "means over seeds"),
@@ -440,12 +453,22 @@ def make_report(
             "paired t-test (seed k with seed k; effect size d_z) and Welch's t-test (Cohen's d)",
         ),
     ]
+
+
+def _figure_blocks(study: Study, figdir: Path) -> list[Block]:
+    palette = colours(list(dict.fromkeys(study.runs.label)))
+    blocks = []
     for env in dict.fromkeys(study.runs.env):
         blocks.append(Block("h2", f"Figures: {env}"))
-        figs = task_figures(env, study.metrics, study.runs, figdir, palette)
-        for kind, paths in figs.items():
+        for kind, paths in task_figures(env, study.metrics, study.runs, figdir, palette).items():
             blocks.append(Block("figure", paths[0], f"{env}: {kind.replace('_', ' ')}"))
-    blocks += [
+    return blocks
+
+
+def _detail_blocks(study: Study, tables: dict[str, pd.DataFrame]) -> list[Block]:
+    blocks = [
+        Block("h2", "Claims in full: what each measures, the scale it was judged at, and why"),
+        Block("table", group_ce_kl(tables["claims"])),
         Block("h2", "Table 2: hyperparameters used (read from the runs' configs)"),
         Block("table", tables["table2_hyperparameters"]),
     ]
@@ -471,8 +494,12 @@ def make_report(
     if len(study.failed):
         cols = [c for c in ("run", "failure", "error") if c in study.failed.columns]
         blocks += [Block("h2", "Failed runs"), Block("table", study.failed[cols])]
+    return blocks
+
+
+def _provenance_blocks(study: Study, extra: tuple[Study, ...], out: Path) -> list[Block]:
     cmd = "qbins report " + str(study.path) + "".join(f" --also {s.path}" for s in extra)
-    blocks += [
+    return [
         Block("h2", "How this was run"),
         Block(
             "p",
@@ -485,12 +512,41 @@ def make_report(
         Block("p", "Study runs: see study.json in the study directory (one entry per run, with overrides)."),
     ]
 
+
+def _write(blocks: list[Block], out: Path, figdir: Path, title: str, markdown_copy) -> Path:
     md = to_markdown(blocks, out)
     (out / "report.md").write_text(md)
     if markdown_copy is not None:
         copy = Path(markdown_copy)
         copy.parent.mkdir(parents=True, exist_ok=True)
-        rel = to_markdown(blocks, out).replace("](figures/", f"]({os.path.relpath(figdir, copy.parent)}/")
-        copy.write_text(rel)
+        copy.write_text(md.replace("](figures/", f"]({os.path.relpath(figdir, copy.parent)}/"))
     (out / "report.html").write_text(to_html(blocks, title))
     return out / "report.md"
+
+
+def make_report(
+    study_dir: str | Path,
+    out: str | Path,
+    markdown_copy: str | Path | None = None,
+    title: str = "qbins reproduction report: Kim 2025, classification critics",
+    also: tuple[str | Path, ...] = (),
+) -> Path:
+    """Write the report of ``study_dir`` to ``out``; returns the path of report.md.
+
+    ``markdown_copy``: also write the Markdown there, with figure links relative to it
+    (how ``docs/reproduction.md`` is made). ``also``: further study directories; a claim that
+    ``study_dir`` cannot measure is judged on the first of them that can (the time claims on a timing
+    study, ``qbins study --study timing``); their runs appear nowhere else. Layout: a one-screen summary
+    of the verdicts, the results, the figures, then the claims in full and the provenance.
+    """
+    study = add_derived(load_study(study_dir))
+    extra = tuple(add_derived(load_study(p)) for p in also)
+    out = Path(out)
+    figdir, tabdir = out / "figures", out / "tables"
+    tabdir.mkdir(parents=True, exist_ok=True)
+    tables = _tables(study, extra)
+    for name, df in tables.items():
+        io.write_csv(tabdir / f"{name}.csv", df)
+    blocks = _summary_blocks(study, tables, title) + _result_blocks(tables) + _figure_blocks(study, figdir)
+    blocks += _detail_blocks(study, tables) + _provenance_blocks(study, extra, out)
+    return _write(blocks, out, figdir, title, markdown_copy)
