@@ -1,7 +1,7 @@
 """Where an env step's time goes outside the update: env.step, agent.act (exploring), buffer.add.
 
 Usage: python benchmarks/step_profile.py [--threads 2] [--steps 2000]
-Times each part of ``qbins.loop.collect`` separately on Pendulum-v1 with the default `ce` agent.
+Times each part of ``qbins.training.collect`` separately on Pendulum-v1 with the default `ce` agent.
 """
 
 from __future__ import annotations

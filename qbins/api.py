@@ -26,9 +26,9 @@ from qbins.config import Config, load_config, resolve
 from qbins.envs import announce_import, make_env
 from qbins.errors import QbinsError
 from qbins.evaluation import evaluate_agent
-from qbins.loop import TEST_SEED_OFFSET, load_into, load_torch
-from qbins.loop import train as _train
-from qbins.loop import train_population as _train_population
+from qbins.training import TEST_SEED_OFFSET, load_into, load_torch
+from qbins.training import train as _train
+from qbins.training import train_population as _train_population
 
 
 @dataclass

@@ -107,7 +107,7 @@ def _compare(args: argparse.Namespace) -> int:
 
     if not Path(args.study_dir).is_dir():
         raise QbinsError(f"study directory {args.study_dir!r} does not exist")
-    text = mujoco_report(args.study_dir, args.step)
+    text = mujoco_report(args.study_dir, args.step, figure=args.figure)
     if args.markdown:
         from qbins import io
 
@@ -221,12 +221,18 @@ def _bench(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from qbins import __version__
-    from qbins.agents import AGENTS
-    from qbins.config import field_help
 
     p = argparse.ArgumentParser(prog="qbins", description="Classification critics for continuous-control RL.")
     p.add_argument("--version", action="version", version=f"qbins {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_train, _add_evaluate, _add_study, _add_analysis, _add_bench):
+        add(sub)
+    return p
+
+
+def _add_train(sub) -> None:
+    from qbins.agents import AGENTS
+    from qbins.config import field_help
 
     keys = "\n".join(f"  {k:18s} {h}" for k, h in field_help().items())
     t = sub.add_parser(
@@ -263,6 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", default=None, help="start from a config.json (then --agent, --env, --set override it)")
     t.set_defaults(func=_train)
 
+
+def _add_evaluate(sub) -> None:
     e = sub.add_parser("evaluate", help="run deterministic test episodes of a trained run")
     e.add_argument("run_dir")
     e.add_argument("--episodes", type=int, default=100, help="test episodes (default: %(default)s)")
@@ -273,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=int, default=1, help="torch threads (default: %(default)s; one is fastest for one policy)"
     )
     e.set_defaults(func=_evaluate)
+
+
+def _add_study(sub) -> None:
+    from qbins.agents import AGENTS
     from qbins.study import PRESETS, STUDIES
 
     st = sub.add_parser("study", help="run a grid of (task, agent, seed) runs, resumable")
@@ -310,6 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     st.set_defaults(func=_study)
 
+
+def _add_analysis(sub) -> None:
+    from qbins.study import PRESETS
+
     rp = sub.add_parser("report", help="figures, tables, statistics and claim verdicts from a study directory")
     rp.add_argument("study_dir")
     rp.add_argument("--out", default=None, help="report directory (default STUDY_DIR/report)")
@@ -342,7 +358,13 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("study_dir")
     cp.add_argument("--step", type=int, default=100_000, help="the budget compared (default: %(default)s)")
     cp.add_argument("--markdown", default=None, help="also write the tables to this Markdown file")
+    cp.add_argument(
+        "--figure", default=None, help="write the rliable performance profiles to this PNG (linked from --markdown)"
+    )
     cp.set_defaults(func=_compare)
+
+
+def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="time qbins agents and SB3 / sbx peers side by side on this machine")
     b.add_argument(
         "--agents",
@@ -358,7 +380,6 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-peers", action="store_true", help="time qbins variants only (no SB3 / sbx)")
     b.add_argument("--markdown", default=None, help="also write the table as Markdown (docs/performance.md)")
     b.set_defaults(func=_bench)
-    return p
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -394,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"qbins: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
-        from qbins.loop import Interrupted
+        from qbins.training import Interrupted
 
         if isinstance(e, Interrupted):
             print(f"qbins: interrupted: {e}", file=sys.stderr)

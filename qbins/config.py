@@ -368,7 +368,30 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
             values["support_reach"] = user.get("support_reach", AUTO_REACH)
     cfg = Config.from_dict(values)
     check_used(spec, cfg, user)
+    if cfg.env not in PRESETS:
+        from qbins.envs import make_env
+
+        make_env(cfg.env).close()  # an unknown or unusable task fails here, before a warning about its preset
+        warn_guessed(cfg, user)
     return cfg
+
+
+PRESET_KEYS = ("steps", "warmup_steps", "eval_every")  # the per-task budget a task preset sets
+
+
+def warn_guessed(cfg: Config, user: dict[str, Any]) -> None:
+    """One line for a task without a preset, naming the per-task settings qbins had to guess (the
+    budget the user did not give), and how to change them."""
+    guessed = [k for k in PRESET_KEYS if k not in user]
+    if not guessed:
+        return
+    values = ", ".join(f"{k}={getattr(cfg, k):,}" for k in guessed)
+    sets = " ".join(f"--set {k}=N" for k in guessed)
+    warnings.warn(
+        f"{cfg.env} has no task preset: it trains with qbins's defaults {values} (change them with {sets})",
+        QbinsWarning,
+        stacklevel=3,
+    )
 
 
 AUTO_REACH = 4.0  # support_reach of the tasks without a hand-set support (see auto_support)

@@ -46,8 +46,37 @@ def compiler_problem(device: str) -> str | None:
     return None
 
 
+def inductor_cache_dir() -> Path:
+    """Where compiled updates are cached between runs: ``$TORCHINDUCTOR_CACHE_DIR`` when set, else
+    ``$XDG_CACHE_HOME/qbins/inductor`` (``~/.cache/qbins/inductor``). Torch's own default lies under
+    the temporary directory, which a reboot empties: a cold compile costs 10-30 s, a warm one 1-2 s."""
+    if os.environ.get("TORCHINDUCTOR_CACHE_DIR"):
+        return Path(os.environ["TORCHINDUCTOR_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "qbins" / "inductor"
+
+
+def use_inductor_cache() -> Path:
+    """Point torch's inductor at ``inductor_cache_dir()`` (a user's ``TORCHINDUCTOR_CACHE_DIR`` wins)."""
+    path = inductor_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:  # e.g. a read-only home: torch's default stays
+        return Path(tempfile.gettempdir())
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(path))
+    return path
+
+
 def decide_compile(compile: bool | str, device: str, updates: int) -> tuple[bool, str]:
-    """``compile`` resolved for a run making ``updates`` gradient updates: (use it, why)."""
+    """``compile`` resolved for a run making ``updates`` gradient updates: (use it, why). A run that
+    compiles uses the cache of earlier runs' compiled updates (``use_inductor_cache``)."""
+    use, why = _decide_compile(compile, device, updates)
+    if use:
+        use_inductor_cache()
+    return use, why
+
+
+def _decide_compile(compile: bool | str, device: str, updates: int) -> tuple[bool, str]:
     if compile is True:
         return True, "compile=true"
     if compile is False:

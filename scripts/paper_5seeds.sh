@@ -6,8 +6,9 @@
 # timed on one CPU, and the main study's ce may have been timed on another. Finished runs are skipped,
 # so the same command resumes from the committed directories on any machine.
 # Usage: scripts/paper_5seeds.sh [OUT [LOSSES_OUT]] (default docs/studies/paper-5seeds and
-# docs/studies/paper-losses); WORKERS=N (default 2). The report then reads both:
-#   qbins report OUT --also LOSSES_OUT --out docs/reproduction --markdown docs/reproduction.md
+# docs/studies/paper-losses); WORKERS=N (default 2). The time claims are judged on a timing study made apart,
+# with nothing else running (qbins study --study timing --out docs/studies/timing); the report then reads it:
+#   qbins report OUT --also docs/studies/timing --out docs/reproduction --markdown docs/reproduction.md
 set -euo pipefail
 out=${1:-docs/studies/paper-5seeds}
 losses=${2:-docs/studies/paper-losses}

@@ -1,3 +1,5 @@
+import os
+import tempfile
 import warnings
 
 import pytest
@@ -22,6 +24,8 @@ def tiny():
 
 
 def pytest_configure(config):
+    # tests write only to temporary directories: compiled updates are cached there, not in ~/.cache/qbins
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(tempfile.gettempdir(), "torchinductor_qbins_tests"))
     torch.set_num_threads(1)  # tests share 2 cores with each other and with background jobs
     warnings.filterwarnings("ignore", message=".*precision lowered.*")
 

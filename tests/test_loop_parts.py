@@ -13,7 +13,7 @@ from qbins.agents import build_agent
 from qbins.buffer import ReplayBuffer
 from qbins.envs import make_env
 from qbins.fastpath import ThreadShare
-from qbins.loop import Episode, collect, evaluate, update
+from qbins.training import Episode, collect, evaluate, update
 
 
 def test_episode_means_update_metrics_and_sums_rewards():

@@ -1,4 +1,4 @@
-"""Population training: S seeds of one config in one process (``qbins.loop.train_population``).
+"""Population training: S seeds of one config in one process (``qbins.training.train_population``).
 
 Properties: a population of one is the single run, bit for bit; seed k's results do not depend
 on which seeds share its population; resume works per population; a failing seed stops alone;
@@ -18,8 +18,8 @@ import tests.faulty_envs  # noqa: F401  (registers the faulty envs)
 from qbins.agents import build_agent
 from qbins.agents.compiled import PopulationUpdate
 from qbins.errors import QbinsError
-from qbins.loop import DivergedError, train, train_population
 from qbins.study import expand, run_study
+from qbins.training import DivergedError, train, train_population
 from tests.test_agents import batch
 
 TINY = dict(
@@ -118,7 +118,7 @@ def test_one_population_update_matches_each_agents_own():
 
 def test_population_resumes_bit_identical(tmp_path, monkeypatch):
     """Interrupted after its step-400 checkpoint, the population resumes and ends as if never stopped."""
-    import qbins.loop as loop
+    import qbins.training.loop as loop
 
     cfgs = [cfg(seed=1, checkpoint_every=200), cfg(seed=2, checkpoint_every=200)]
     train_population(cfgs, [tmp_path / "u1", tmp_path / "u2"], progress=False)
@@ -208,3 +208,20 @@ def test_a_seed_that_stops_first_never_decides_the_others_actor_updates(tmp_path
     assert _actor_steps(beside_healthy) == n // beside_healthy.cfg.policy_delay
     assert isinstance(mixed[0][0], DivergedError) if fault == "diverges" else mixed[0][0]["episodes"] == 2
     assert_same_run(tmp_path / "a1", tmp_path / "b1")
+
+
+def test_a_population_layout_never_leaves_a_worker_idle():
+    from qbins.study.runner import group_populations
+
+    def sizes(agents, population, workers):
+        specs = expand(envs=["Pendulum-v1"], agents=agents, seeds=tuple(range(1, 9)), sets=TINY)
+        groups = group_populations(specs, population, workers)
+        assert sorted(s.name for g in groups for s in g) == sorted(s.name for s in specs)  # every run, once
+        assert all(len({(s.env, s.label) for s in g}) == 1 for g in groups)  # one (task, agent) each
+        return sorted(len(g) for g in groups)
+
+    assert sizes(["ce"], 8, 1) == [8]
+    assert sizes(["ce"], 8, 2) == [4, 4]  # one population per core, not one population of 8 beside an idle core
+    assert sizes(["ce"], 3, 2) == [2, 3, 3]  # as even as the size allows
+    assert sizes(["ce"], 8, 16) == [1] * 8  # more cores than seeds: single-seed runs
+    assert sizes(["ce", "sac"], 8, 2) == [8, 8]  # two populations already fill two cores

@@ -67,3 +67,40 @@ def test_normalise_maps_random_to_0_and_the_reference_to_1():
     assert n.value.tolist() == [0.0, 1.0]
     with pytest.raises(QbinsError, match="no random or reference score for tasks \\['Hopper'\\]"):
         published.normalise(s, {}, {"Hopper": 1.0})
+
+
+def test_score_matrices_keep_the_agents_of_every_task_at_the_seeds_all_share():
+    from qbins.analysis.aggregate import score_matrices
+
+    rows = [("A", "ce", s, float(s)) for s in (1, 2, 3)] + [("B", "ce", s, 10.0 + s) for s in (1, 2)]
+    rows += [("A", "sac", s, -float(s)) for s in (1, 2, 3)] + [("B", "sac", s, -10.0 - s) for s in (3, 1, 2)]
+    rows += [("A", "td3", 1, 0.0)]  # td3 never ran task B: left out
+    scores = pd.DataFrame(rows, columns=["task", "label", "seed", "value"])
+    mats, tasks, runs = score_matrices(scores)
+    assert tasks == ["A", "B"] and runs == 2 and set(mats) == {"ce", "sac"}
+    assert mats["ce"].tolist() == [[1.0, 11.0], [2.0, 12.0]]  # (runs, tasks), lowest seeds first
+    assert mats["sac"].tolist() == [[-1.0, -11.0], [-2.0, -12.0]]
+
+
+def test_paper_task_scores_put_random_play_at_0_and_the_best_agent_at_1(tmp_path):
+    from types import SimpleNamespace
+
+    from qbins.analysis.aggregate import paper_task_scores, performance_profile, score_matrices
+
+    runs = pd.DataFrame(
+        dict(env="T", label=["a", "a", "b", "b"], seed=[1, 2, 1, 2], eval_return_mean=[10.0, 30.0, 0.0, -10.0])
+    )
+    # warm-up episodes (ended at steps <= 100) returned -20 and -40 on average -30; a later one does not count
+    metrics = pd.DataFrame(
+        dict(env="T", split="train", metric="return", step=[50, 100, 300], value=[-20.0, -40.0, 99.0])
+    )
+    study = SimpleNamespace(runs=runs, metrics=metrics, configs=pd.DataFrame(dict(env=["T"], warmup_steps=[100])))
+    scores, rule = paper_task_scores(study)
+    assert rule.startswith(
+        "Scores normalised per task: 0 is the mean return of the study's random warm-up episodes (T -30.0)"
+    )
+    # best mean: a's (10 + 30) / 2 = 20 -> 1; random -30 -> 0
+    assert np.allclose(scores.sort_values(["label", "seed"]).value, [0.8, 1.2, 0.6, 0.4])
+    mats, _, _ = score_matrices(scores)
+    png = performance_profile(mats, tmp_path / "profile.png", reps=50)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000

@@ -20,9 +20,9 @@ from qbins.analysis import stats
 from qbins.analysis.report import make_report
 from qbins.config import Config
 from qbins.errors import QbinsError
-from qbins.loop import DivergedError
 from qbins.study import expand, run_study
 from qbins.study.runner import run_one
+from qbins.training import DivergedError
 from tests.helpers import TINY_RUN, cli_sets, study_cmd
 
 TINY = {**TINY_RUN, "steps": 300}
@@ -326,6 +326,7 @@ def test_paired_test_edge_cases_say_the_real_reason():
 
 # --- 11. exact resume of a killed run -------------------------------------------------------------
 TIMING = {"wall_time_s", "train_steps_per_s", "learn_steps_per_s", "train_time_per_episode_s", "compile_time_s"}
+TIMING |= {"load_avg", "runnable_avg", "load_samples"}  # the machine's load while the run ran, not the run
 
 
 def _killed_and_resumed(tmp_path, agent, compile_):

@@ -349,7 +349,7 @@ def test_times_are_compared_only_between_runs_timed_in_like_conditions():
             "precision_used": "fp32",
             "population_size": 1,
             "qbins_version": "0.1.0+abc",
-            "runnable_avg": 1.1,
+            "load_avg": 1.1,
             "update_steps": 3000,
             "s_per_step": [1.0, 1.0, 1.0, 100.0, 100.0, 2.0, 2.0, 2.0],
         }
@@ -364,8 +364,8 @@ def test_times_are_compared_only_between_runs_timed_in_like_conditions():
     row = evaluate(timing(unlike), [claim]).iloc[0]
     assert row.verdict == "not measurable at this scale" and row.measured == "-"
     assert row.note == "Pendulum-v1: no runs of ce and sac timed in like conditions (not compared)"
-    # like conditions but the machine was busy (another job runnable at every sample): never compared
-    busy = runs[runs.cpu == "X"].assign(runnable_avg=[1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
+    # like conditions but the machine was busy (a load average of 2 with one thread): never compared
+    busy = runs[runs.cpu == "X"].assign(load_avg=[1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
     row = evaluate(timing(busy), [claim]).iloc[0]
     assert row.verdict == "not measurable at this scale"
     assert (

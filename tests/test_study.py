@@ -225,7 +225,7 @@ def test_volatility_on_hand_made_series():
 
 
 def test_episode_stats_skip_warmup_episodes():
-    from qbins.loop import episode_stats
+    from qbins.training import episode_stats
 
     rows = [
         dict(split="train", episode=e, metric="episode_time_s", value=t) for e, t in [(1, 0.01), (2, 1.0), (3, 3.0)]

@@ -92,6 +92,20 @@ def test_a_task_without_a_preset_gets_the_automatic_support_for_categorical_crit
     assert qbins.make_config("ce", "Pendulum-v1").support == "fixed"  # a preset's support is kept
 
 
+def test_a_task_without_a_preset_says_which_budget_it_guessed():
+    import tests.faulty_envs  # noqa: F401
+
+    guess = r"CustomPendulum-v0 has no task preset: it trains with qbins's defaults steps=20,000, warmup_steps="
+    with pytest.warns(QbinsWarning, match=guess + r".*\(change them with --set steps=N --set warmup_steps=N"):
+        qbins.make_config("sac", "tests.faulty_envs:CustomPendulum-v0")
+    with pytest.warns(QbinsWarning, match=r"defaults eval_every=[\d,]+ \(change them with --set eval_every=N\)"):
+        qbins.make_config("ce", "tests.faulty_envs:CustomPendulum-v0", steps=500, warmup_steps=100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", QbinsWarning)  # nothing guessed, nothing said; a preset's task says nothing
+        qbins.make_config("ce", "tests.faulty_envs:CustomPendulum-v0", steps=500, warmup_steps=100, eval_every=0)
+        qbins.make_config("ce", "Pendulum-v1")
+
+
 def test_run_files_honour_the_umask_and_stale_temporaries_are_removed(tmp_path):
     io.write_json(tmp_path / "a.json", {"x": 1})
     mask = os.umask(0)
@@ -162,7 +176,8 @@ def test_evaluate_has_threads_and_shows_its_defaults():
 def test_resume_keeps_what_the_run_decided_at_its_start(tmp_path, monkeypatch):
     import torch
 
-    from qbins import fastpath, loop
+    from qbins import fastpath
+    from qbins.training import loop
 
     p = _train("tests.faulty_envs:InterruptedPendulum-v0", tmp_path / "run", str(tmp_path / "m"), "--set", "threads=0")
     assert p.returncode == 130, p.stderr
@@ -251,7 +266,7 @@ def _cuda() -> bool:
 
 @pytest.mark.skipif(not _cuda(), reason="needs a CUDA GPU")
 def test_cuda_populations_give_each_seed_its_own_device_stream(tmp_path):
-    from qbins.loop import train_population
+    from qbins.training import train_population
 
     kw = dict(steps=400, warmup_steps=100, hidden=(32, 32), batch_size=32, eval_every=0, test_episodes=1)
     kw.update(q_episodes=1, threads=1, compile=False, device="cuda")

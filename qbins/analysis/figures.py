@@ -83,8 +83,18 @@ def task_figures(
     r = runs[runs.env == env]
     labels = list(dict.fromkeys(r.label))
     slug = env.replace("/", "_")
-    figs: dict[str, list[Path]] = {}
+    kinds = {
+        "losses": _losses_figure,
+        "learning_curve": _curves_figure,
+        "final_return": _final_figure,
+        "train_time": _time_figure,
+        "summary": _summary_figure,
+    }
+    return {kind: draw(env, m, r, labels, palette, out, slug) for kind, draw in kinds.items()}
 
+
+def _losses_figure(env: str, m: pd.DataFrame, r: pd.DataFrame, labels: list[str], palette, out: Path, slug: str):
+    """Critic and actor loss per training episode (mean over seeds)."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
     for ax, name in zip(axes, ("critic_loss", "actor_loss")):
         for lab in labels:
@@ -99,8 +109,11 @@ def task_figures(
             ax.set_yscale("symlog")
     _legend(axes[0])
     fig.suptitle(env)
-    figs["losses"] = _save(fig, out, f"{slug}_losses")
+    return _save(fig, out, f"{slug}_losses")
 
+
+def _curves_figure(env: str, m: pd.DataFrame, r: pd.DataFrame, labels: list[str], palette, out: Path, slug: str):
+    """Return vs training episodes and deterministic evaluation return vs env steps, with 95% CIs."""
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
     for ax, (split, metric, x) in zip(axes, [("train", "return", "episode"), ("eval", "return_mean", "step")]):
         for lab in labels:
@@ -119,8 +132,11 @@ def task_figures(
     )
     fig.suptitle(f"{env}: learning curves (mean, 95% CI over seeds where >= 3 seeds)")
     _legend(axes[0])
-    figs["learning_curve"] = _save(fig, out, f"{slug}_learning_curve")
+    return _save(fig, out, f"{slug}_learning_curve")
 
+
+def _final_figure(env: str, m: pd.DataFrame, r: pd.DataFrame, labels: list[str], palette, out: Path, slug: str):
+    """Final deterministic test return per seed, as box plots."""
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     data = [r[r.label == lab].eval_return_mean.dropna().values for lab in labels]
     bp = ax.boxplot(data, patch_artist=True, showmeans=True)
@@ -131,8 +147,11 @@ def task_figures(
     for i, vals in enumerate(data):
         ax.scatter(np.full(len(vals), i + 1) + np.linspace(-0.08, 0.08, len(vals)), vals, s=10, color="k", zorder=3)
     ax.set(ylabel="final test return (per seed)", title=f"{env}: final deterministic return")
-    figs["final_return"] = _save(fig, out, f"{slug}_final_return")
+    return _save(fig, out, f"{slug}_final_return")
 
+
+def _time_figure(env: str, m: pd.DataFrame, r: pd.DataFrame, labels: list[str], palette, out: Path, slug: str):
+    """Wall time per training episode and cumulative training time."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
     for lab in labels:
         for ax, name in zip(axes, ("episode_time_s", "train_time_s")):
@@ -144,8 +163,11 @@ def task_figures(
     axes[1].set(xlabel="training episode", ylabel="seconds", title="cumulative training time")
     _legend(axes[0])
     fig.suptitle(env)
-    figs["train_time"] = _save(fig, out, f"{slug}_train_time")
+    return _save(fig, out, f"{slug}_train_time")
 
+
+def _summary_figure(env: str, m: pd.DataFrame, r: pd.DataFrame, labels: list[str], palette, out: Path, slug: str):
+    """Model size, Q-value accuracy, loss stability and time per step (mean, sd over seeds)."""
     panels = [
         ("params_total", "parameters (actor + critics)"),
         ("q_mae", "Q-value MAE"),
@@ -166,5 +188,4 @@ def task_figures(
         ax.tick_params(axis="x", rotation=30)
     fig.suptitle(f"{env}: model size, Q-value accuracy and loss stability (mean, sd over seeds)")
     fig.tight_layout()
-    figs["summary"] = _save(fig, out, f"{slug}_summary")
-    return figs
+    return _save(fig, out, f"{slug}_summary")

@@ -14,6 +14,13 @@ import numpy as np
 import pandas as pd
 
 from qbins.analysis import stats
+from qbins.analysis.aggregate import (  # noqa: F401 (normalise, aggregates: also read from here)
+    aggregates,
+    normalise,
+    performance_profile,
+    probability_of_improvement,
+    score_matrices,
+)
 from qbins.errors import QbinsError
 
 PROVENANCE_FIELDS = ("source", "algorithm", "repository", "path", "commit", "seeds", "protocol")
@@ -74,58 +81,6 @@ def side_by_side(ours: pd.DataFrame, published: pd.DataFrame, step: int) -> pd.D
     return pd.DataFrame(rows).sort_values(["task", "algorithm"]).reset_index(drop=True)
 
 
-def normalise(scores: pd.DataFrame, random: dict[str, float], reference: dict[str, float]) -> pd.DataFrame:
-    """Scores rescaled per task: (x - random) / (reference - random): a random policy is 0 and the
-    reference (the published SAC at 1M steps) is 1."""
-    out = scores.copy()
-    lo, hi = out.task.map(random), out.task.map(reference)
-    if lo.isna().any() or hi.isna().any():
-        missing = sorted(set(out.task[lo.isna() | hi.isna()]))
-        raise QbinsError(f"no random or reference score for tasks {missing}")
-    out["value"] = (out.value - lo) / (hi - lo)
-    return out
-
-
-def aggregates(normalised: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> pd.DataFrame:
-    """rliable's aggregates over tasks (Agarwal et al. 2021): IQM and optimality gap with stratified
-    bootstrap 95% CIs, from ``{algorithm: (runs, tasks) normalised scores}``."""
-    from rliable import library as rly
-    from rliable import metrics
-
-    def fn(x):
-        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_optimality_gap(x)])
-
-    point, ci = rly.get_interval_estimates(normalised, fn, reps=reps, random_state=np.random.RandomState(seed))
-    rows = []
-    for alg in normalised:
-        rows.append(
-            {
-                "algorithm": alg,
-                "iqm": point[alg][0],
-                "iqm_lo": ci[alg][0, 0],
-                "iqm_hi": ci[alg][1, 0],
-                "optimality_gap": point[alg][1],
-                "gap_lo": ci[alg][0, 1],
-                "gap_hi": ci[alg][1, 1],
-            }
-        )
-    return pd.DataFrame(rows)
-
-
-def probability_of_improvement(
-    x: np.ndarray, y: np.ndarray, reps: int = 2000, seed: int = 0
-) -> tuple[float, float, float]:
-    """P(X > Y) averaged over tasks (rliable), with its stratified bootstrap 95% CI; (runs, tasks) each."""
-    from rliable import library as rly
-    from rliable import metrics
-
-    point, ci = rly.get_interval_estimates(
-        {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
-    )
-    lo, hi = np.asarray(ci["x,y"], float).ravel()
-    return float(np.asarray(point["x,y"]).ravel()[0]), float(lo), float(hi)
-
-
 def _ours(study_dir: Path) -> pd.DataFrame:
     """qbins's final returns (the 10-episode test at the end of the budget) per task, label, seed."""
     from qbins.analysis.load import load_study
@@ -150,79 +105,81 @@ def _fmt(row) -> str:
     return f"| {row.task} | {row.algorithm} | {row.step:,} | {row.mean:,.0f} | {row.iqm:,.0f} | {ci} | {row.seeds} |"
 
 
-def mujoco_report(study_dir: str | Path, step: int = 100_000, folder: str | Path = DEFAULT_DIR) -> str:
+def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float], figure) -> list[str]:
+    """rliable's aggregates of the agents that ran every task, normalised to random = 0 and the
+    published SAC at 1M = 1, P(ce_plus > sac / td3), and the performance profile figure."""
+    random = meta["random"]["scores"]
+    mats, tasks, seeds = score_matrices(normalise(ours, random, reference))
+    if not mats:
+        return ["Not yet: no agent has runs on every task of the study."]
+    agg = aggregates(mats)
+    lines = [
+        "Normalised per task: (return - random) / (published SAC at 1M - random); random = "
+        + ", ".join(f"{t} {v:,.1f}" for t, v in random.items() if t in tasks)
+        + f" ({meta['random']['protocol']}); published SAC at 1M = "
+        + ", ".join(f"{t} {v:,.0f}" for t, v in reference.items() if t in tasks)
+        + f". Tasks: {', '.join(tasks)}; {seeds} seeds per task.",
+        "",
+        *aggregate_table(agg),
+    ]
+    for other in ("sac", "td3"):
+        if "ce_plus" in mats and other in mats and seeds >= 2:
+            p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
+            lines.append(f"\nP(ce_plus > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
+    if figure is not None and seeds >= 2:
+        path = performance_profile(mats, figure, title=f"MuJoCo at {ours.steps.max():,} steps")
+        lines += ["", f"![performance profiles]({Path(path).name})"]
+    return lines
+
+
+def aggregate_table(agg: pd.DataFrame) -> list[str]:
+    """Markdown rows of ``aggregates``' table."""
+    return [
+        "| agent | IQM | 95% CI | optimality gap | 95% CI |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {r.algorithm} | {r.iqm:.3f} | [{r.iqm_lo:.3f}, {r.iqm_hi:.3f}] | {r.optimality_gap:.3f} | "
+            f"[{r.gap_lo:.3f}, {r.gap_hi:.3f}] |"
+            for r in agg.itertuples()
+        ),
+    ]
+
+
+def mujoco_report(
+    study_dir: str | Path, step: int = 100_000, folder: str | Path = DEFAULT_DIR, figure: str | Path | None = None
+) -> str:
     """Markdown: qbins's MuJoCo runs at ``step`` beside the published SAC, TD3 and SimbaV2 curves,
-    normalised aggregates (rliable) where every task has runs, and the cost per step."""
+    normalised aggregates (rliable) where every task has runs, and the cost per step; ``figure``: where
+    to write the performance profiles (PNG), linked from the Markdown by its file name."""
     published, prov = load_published(folder)
     meta = json.loads((Path(folder) / "mujoco-published.json").read_text())
     ours = _ours(Path(study_dir))
     table = side_by_side(ours, published[published.task.isin(ours.task)], step)
-    lines = [
-        "| task | algorithm | step | mean | IQM | 95% CI of the mean | seeds |",
-        "|---|---|---|---|---|---|---|",
-        *(_fmt(r) for r in table.itertuples()),
-    ]
-    random = meta["random"]["scores"]
     sac_1m = at_step(published[(published.source == "SimbaV2") & (published.algorithm == "SAC")], 1_000_000)
     reference = sac_1m.groupby("task").value.mean().to_dict()
-    agg_lines: list[str] = []
-    tasks = sorted(set(ours.task))
-    labels = [lab for lab in sorted(set(ours.label)) if ours[ours.label == lab].task.nunique() == len(tasks)]
-    if len(tasks) >= 1 and labels:
-        norm = normalise(ours[ours.task.isin(tasks)], random, reference)
-        seeds = int(min(norm[norm.label == lab].groupby("task").seed.nunique().min() for lab in labels))
-        mats = {
-            lab: np.stack(
-                [
-                    norm[(norm.label == lab) & (norm.task == t)].sort_values("seed").value.to_numpy()[:seeds]
-                    for t in tasks
-                ],
-                axis=1,
-            )
-            for lab in labels
-        }  # (runs, tasks)
-        agg = aggregates(mats)
-        agg_lines = [
-            "Normalised per task: (return - random) / (published SAC at 1M - random); random = "
-            + ", ".join(f"{t} {v:,.1f}" for t, v in random.items() if t in tasks)
-            + " "
-            f"({meta['random']['protocol']}); published SAC at 1M = "
-            + ", ".join(f"{t} {v:,.0f}" for t, v in reference.items() if t in tasks)
-            + f". Tasks: {', '.join(tasks)}; {seeds} seeds per task.",
-            "",
-            "| agent | IQM | 95% CI | optimality gap | 95% CI |",
-            "|---|---|---|---|---|",
-            *(
-                f"| {r.algorithm} | {r.iqm:.3f} | [{r.iqm_lo:.3f}, {r.iqm_hi:.3f}] | {r.optimality_gap:.3f} | "
-                f"[{r.gap_lo:.3f}, {r.gap_hi:.3f}] |"
-                for r in agg.itertuples()
-            ),
-        ]
-        for other in ("sac", "td3"):
-            if "ce_plus" in mats and other in mats and seeds >= 2:
-                p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
-                agg_lines.append(f"\nP(ce_plus > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
     cost = ours.groupby(["label", "cpu"]).ms_per_step.mean().reset_index()
-    cost_lines = ["| agent | CPU | ms per learning step (mean over runs) |", "|---|---|---|"]
-    cost_lines += [f"| {r.label} | {r.cpu} | {r.ms_per_step:.1f} |" for r in cost.itertuples()]
     sources = [f"- {p['algorithm']} ({p['source']}): {p['repository']} `{p['path']}` at {p['commit'][:12]}, "
                f"{p['seeds']} seeds; {p['protocol']}" for p in prov]  # fmt: skip
     return "\n".join(
         [
             f"### Final return at {step:,} steps beside published curves",
             "",
-            *lines,
+            "| task | algorithm | step | mean | IQM | 95% CI of the mean | seeds |",
+            "|---|---|---|---|---|---|---|",
+            *(_fmt(r) for r in table.itertuples()),
             "",
             "Published curves:",
             *sources,
             "",
             "### Aggregates",
             "",
-            *(agg_lines or ["Not yet: no agent has runs on every task of the study."]),
+            *_aggregate_lines(ours, meta, reference, figure),
             "",
             "### Cost",
             "",
-            *cost_lines,
+            "| agent | CPU | ms per learning step (mean over runs) |",
+            "|---|---|---|",
+            *(f"| {r.label} | {r.cpu} | {r.ms_per_step:.1f} |" for r in cost.itertuples()),
             "",
         ]
     )

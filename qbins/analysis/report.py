@@ -7,278 +7,40 @@ report.md, a self-contained report.html (figures embedded), figures/ (PNG and SV
 
 from __future__ import annotations
 
-import base64
-import html
 import os
 import platform
 import re
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from qbins import io
-from qbins.agents import AGENTS
 from qbins.analysis import claims as claims_mod
-from qbins.analysis import stats
 from qbins.analysis.figures import colours, task_figures
 from qbins.analysis.load import Study, load_study
-from qbins.evaluation import cpu_model, volatility
-
-CLASSIFIERS = ("ce", "kl", "ce_plus", "hlgauss")
-BASELINES = ("sac", "td3", "ctd4")
-HYPER = [
-    "actor_lr",
-    "critic_lr",
-    "gamma",
-    "batch_size",
-    "v_min",
-    "v_max",
-    "num_atoms",
-    "loss",
-    "target",
-    "tau",
-    "buffer_size",
-    "steps",
-    "episodes",
-    "warmup_steps",
-    "hidden",
-    "exploration",
-    "exploration_noise",
-    "policy_delay",
-    "n_critics",
-    "lower_bound",
-    "test_episodes",
-]
-
-
-# --- document blocks, rendered to Markdown and HTML -------------------------------------------
-@dataclass
-class Block:
-    kind: str  # h1, h2, h3, p, table, figure
-    content: Any
-    caption: str = ""
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float | np.floating):
-        if not np.isfinite(v):
-            return "n/a"
-        return f"{v:.3g}" if abs(v) < 1e-2 or abs(v) >= 1e5 else f"{v:,.2f}".rstrip("0").rstrip(".")
-    return str(v)
-
-
-def _cell(v: Any) -> str:
-    """A Markdown table cell: a '|' in the text (e.g. "max |loss|") would end the cell, so it is escaped."""
-    return _fmt(v).replace("|", "\\|").replace("\n", " ")
-
-
-def to_markdown(blocks: list[Block], base: Path) -> str:
-    lines = []
-    for b in blocks:
-        if b.kind in ("h1", "h2", "h3"):
-            lines += ["#" * int(b.kind[1]) + " " + b.content, ""]
-        elif b.kind == "p":
-            lines += [b.content, ""]
-        elif b.kind == "table":
-            df: pd.DataFrame = b.content
-            lines.append("| " + " | ".join(_cell(c) for c in df.columns) + " |")
-            lines.append("|" + "---|" * len(df.columns))
-            lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
-            lines += ["", f"*{b.caption}*" if b.caption else "", ""]
-        elif b.kind == "figure":
-            lines += [f"![{b.caption}]({Path(b.content).relative_to(base).as_posix()})", ""]
-    return "\n".join(lines)
-
-
-def to_html(blocks: list[Block], title: str) -> str:
-    css = (
-        "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
-        "table{border-collapse:collapse;margin:1em 0;font-size:0.85em}td,th{border:1px solid #ccc;"
-        "padding:3px 7px;text-align:left}th{background:#f3f3f3}td.num{text-align:right}"
-        "img{max-width:100%;border:1px solid #eee}figcaption{color:#555;font-size:0.9em}"
-        ".reproduced{color:#1a7f37;font-weight:600}.not-reproduced{color:#b42318;font-weight:600}"
-    )
-    out = [
-        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-        f"<style>{css}</style></head><body>"
-    ]
-    for b in blocks:
-        if b.kind in ("h1", "h2", "h3"):
-            out.append(f"<{b.kind}>{html.escape(b.content)}</{b.kind}>")
-        elif b.kind == "p":
-            out.append(f"<p>{html.escape(b.content)}</p>")
-        elif b.kind == "table":
-            df = b.content
-            head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
-            rows = []
-            for row in df.itertuples(index=False):
-                cells = []
-                for col, v in zip(df.columns, row, strict=True):
-                    cls = " class='num'" if isinstance(v, int | float | np.number) else ""
-                    if col == "verdict" and v in ("reproduced", "not reproduced"):
-                        cls = f" class='{v.replace(' ', '-')}'"
-                    cells.append(f"<td{cls}>{html.escape(_fmt(v))}</td>")
-                rows.append("<tr>" + "".join(cells) + "</tr>")
-            cap = f"<caption>{html.escape(b.caption)}</caption>" if b.caption else ""
-            out.append(f"<table>{cap}<tr>{head}</tr>{''.join(rows)}</table>")
-        elif b.kind == "figure":
-            data = base64.b64encode(Path(b.content).read_bytes()).decode()
-            out.append(
-                f"<figure><img alt='{html.escape(b.caption)}' src='data:image/png;base64,{data}'>"
-                f"<figcaption>{html.escape(b.caption)}</figcaption></figure>"
-            )
-    out.append("</body></html>")
-    return "\n".join(out)
-
-
-# --- tables -----------------------------------------------------------------------------------
-def add_derived(study: Study) -> Study:
-    """Per-run measures the report judges claims on: seconds per training step (after the warm-up,
-    evaluation and compilation excluded; a population's S seeds share its wall clock, so a seed's
-    step costs 1/S of the population's, and so does its episode) and the volatility of the per-episode
-    mean Q estimate."""
-    r = study.runs.copy()
-    size = r["population_size"].fillna(1) if "population_size" in r else 1
-    if "learn_steps_per_s" in r:
-        r["s_per_step"] = 1.0 / (r["learn_steps_per_s"] * size)
-    if "train_time_per_episode_s" in r:  # summary.json keeps the population's wall clock per episode
-        r["train_time_per_episode_s"] = r["train_time_per_episode_s"] / size
-    q = study.metrics[(study.metrics.split == "train") & (study.metrics.metric == "q_mean")]
-    vol = q.groupby(["env", "label", "seed"]).value.apply(volatility).rename("q_volatility")
-    r = r.drop(columns=[c for c in ("q_volatility",) if c in r]).merge(
-        vol.reset_index(), on=["env", "label", "seed"], how="left"
-    )
-    study.runs = r
-    return study
+from qbins.analysis.render import Block, to_html, to_markdown  # noqa: F401  (re-exported)
+from qbins.analysis.tables import (  # noqa: F401  (re-exported: the report's tables)
+    BASELINES,
+    CLASSIFIERS,
+    HYPER,
+    add_derived,
+    final_returns,
+    seed_accounting,
+    solved_table,
+    table2,
+    table3,
+    tests_table,
+    time_per_step,
+)
+from qbins.evaluation import cpu_model
 
 
 def claims(study: Study, also: tuple[Study, ...] = ()) -> pd.DataFrame:
     """Every quantitative claim of the paper (``qbins.analysis.claims.CLAIMS``) with our verdict; a
     claim ``study`` cannot measure is judged on the first study of ``also`` that can."""
     return claims_mod.evaluate(add_derived(study), scale=_scale, others=tuple(add_derived(s) for s in also))
-
-
-def time_per_step(study: Study) -> pd.DataFrame:
-    """Milliseconds per training step and per learning episode, per task, agent and the CPU the runs
-    were timed on, with each agent's ratio to SAC's runs on the same task and CPU."""
-    r = study.runs.assign(cpu=claims_mod._machine(study.runs))
-    g = r.groupby(["env", "label", "cpu"], sort=False)
-    t = g[["s_per_step", "train_time_per_episode_s"]].mean().reset_index()
-    t.insert(3, "runs", g.seed.count().to_numpy())
-    t["ms_per_step"] = 1000 * t.pop("s_per_step")
-    sac = t[t.label == "sac"].set_index(["env", "cpu"]).ms_per_step.rename("sac_ms")
-    t["step_time_vs_sac"] = t.ms_per_step / t.join(sac, on=["env", "cpu"]).sac_ms
-    return t.rename(columns={"train_time_per_episode_s": "s_per_episode"})
-
-
-def solved_table(study: Study) -> pd.DataFrame:
-    """Per task with a 'solved' threshold: seeds that reach it per agent, and the mean return."""
-    rows = []
-    for (env, label), g in study.runs.groupby(["env", "label"], sort=False):
-        if env in claims_mod.SOLVED:
-            thr = claims_mod.SOLVED[env]
-            x = g.eval_return_mean.dropna()
-            rows.append(
-                {
-                    "env": env,
-                    "agent": label,
-                    "threshold": thr,
-                    "seeds solved": f"{int((x >= thr).sum())}/{len(x)}",
-                    "mean return": float(x.mean()),
-                    "min": float(x.min()),
-                    "max": float(x.max()),
-                }
-            )
-    return pd.DataFrame(rows)
-
-
-def table2(study: Study) -> pd.DataFrame:
-    c = study.configs.copy()
-    c["hidden"] = c["hidden"].map(lambda h: "x".join(map(str, h)))
-    categorical = c.agent.map(lambda a: a in AGENTS and "loss" in AGENTS[a].defaults)
-    for col in ("num_atoms", "loss", "target"):  # fields only a categorical critic reads
-        if col in c:
-            c[col] = c[col].astype(object).where(categorical, "-")
-    cols = [h for h in HYPER if h in c]
-    return c.groupby(["env", "label"], sort=False)[cols].first().reset_index()
-
-
-def final_returns(study: Study) -> pd.DataFrame:
-    rows = []
-    for (env, label), g in study.runs.groupby(["env", "label"], sort=False):
-        rows.append({"env": env, "label": label, **stats.describe(g.eval_return_mean.dropna())})
-    return pd.DataFrame(rows)
-
-
-def table3(study: Study) -> pd.DataFrame:
-    r = study.runs
-    cols = {
-        "critic_loss_volatility": "critic loss volatility",
-        "critic_loss_max_abs": "max |critic loss|",
-        "actor_loss_volatility": "actor loss volatility",
-        "train_time_per_episode_s": "s per episode",
-        "train_steps_per_s": "steps/s",
-        "params_total": "parameters",
-        "q_mae": "Q MAE",
-        "q_bias": "Q bias",
-        "q_edge_mass": "edge-atom mass",
-        "q_volatility": "mean-Q volatility",
-        "s_per_step": "s per step",
-        "eval_return_mean": "final return",
-    }
-    cols = {k: v for k, v in cols.items() if k in r}
-    t = r.groupby(["env", "label"], sort=False)[list(cols)].mean().reset_index().rename(columns=cols)
-    return t
-
-
-def seed_accounting(study: Study) -> pd.DataFrame:
-    """Per (task, agent): runs finished, failed (raised or worker died) and diverged (non-finite values)."""
-    frames = [study.runs.assign(_kind="finished")]
-    if len(study.failed):
-        kind = study.failed.get("failure", pd.Series("error", index=study.failed.index)).fillna("error")
-        frames.append(study.failed.assign(_kind=np.where(kind == "diverged", "diverged", "failed")))
-    allruns = pd.concat(frames, ignore_index=True)
-    t = allruns.groupby(["env", "label", "_kind"], sort=False).seed.nunique().unstack(fill_value=0)
-    for k in ("finished", "failed", "diverged"):
-        if k not in t:
-            t[k] = 0
-    t = t[["finished", "failed", "diverged"]].reset_index().rename(columns={"label": "agent"})
-    t.columns.name = None
-    return t
-
-
-def tests_table(study: Study) -> pd.DataFrame:
-    rows = []
-    r = study.runs
-    for env, g in r.groupby("env", sort=False):
-        for a in CLASSIFIERS:
-            for b in BASELINES:
-                ga, gb = g[g.label == a].set_index("seed"), g[g.label == b].set_index("seed")
-                if ga.empty or gb.empty:
-                    continue
-                common = ga.index.intersection(gb.index)
-                for name, res in [
-                    ("paired t", stats.paired_test(ga.loc[common].eval_return_mean, gb.loc[common].eval_return_mean)),
-                    ("Welch t", stats.welch_test(ga.eval_return_mean, gb.eval_return_mean)),
-                ]:
-                    rows.append(
-                        {
-                            "env": env,
-                            "A": a,
-                            "B": b,
-                            "test": name,
-                            "seeds": res["n"],
-                            "t": res["t"],
-                            "p": res["p"],
-                            "effect size": res["effect"],
-                            "significant (p<0.05)": stats.verdict_text(res),
-                        }
-                    )
-    return pd.DataFrame(rows)
 
 
 # --- claims -----------------------------------------------------------------------------------
@@ -455,6 +217,50 @@ def _result_blocks(tables: dict[str, pd.DataFrame]) -> list[Block]:
     ]
 
 
+AGGREGATE_MIN_SEEDS = 3  # an agent with fewer seeds per task would cut every agent's matrix to them
+
+
+def _aggregate_blocks(study: Study, figdir: Path) -> list[Block]:
+    """rliable over the study's tasks: IQM and optimality gap of normalised final returns, the
+    probability that qbins's recommended agent and the paper's ce improve on the baselines, and the
+    performance profiles."""
+    from qbins.analysis import aggregate
+
+    per = study.runs.groupby(["label", "env"]).seed.nunique().groupby("label").min()
+    labels = tuple(per[per >= AGGREGATE_MIN_SEEDS].index)
+    scores, rule = aggregate.paper_task_scores(study, labels)
+    mats, tasks, runs = aggregate.score_matrices(scores)
+    if len(tasks) < 2 or runs < 2 or len(mats) < 2:
+        return []
+    pairs = [(a, b) for a in ("ce_plus", "ce") for b in ("sac", "ctd4", "td3") if a in mats and b in mats]
+    probs = [(a, b, *aggregate.probability_of_improvement(mats[a], mats[b])) for a, b in pairs]
+    path = aggregate.performance_profile(mats, figdir / "aggregate_performance_profile.png", title="all tasks")
+    text = (
+        f"{rule}. Tasks: {', '.join(tasks)}; the first {runs} seeds per task of each agent with at least "
+        f"{AGGREGATE_MIN_SEEDS} on every task (rliable's stratified bootstrap needs as many runs per task), "
+        "2,000 bootstrap replications. "
+        + " ".join(f"P({a} > {b}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f})." for a, b, p, lo, hi in probs)
+    )
+    return [
+        Block("h2", "Aggregates over the tasks (rliable)"),
+        Block("p", text),
+        Block("table", _aggregate_frame(aggregate.aggregates(mats))),
+        Block("figure", path, "performance profiles: the fraction of runs above each normalised score"),
+    ]
+
+
+def _aggregate_frame(agg: pd.DataFrame) -> pd.DataFrame:
+    return pd.DataFrame(
+        {
+            "agent": agg.algorithm,
+            "IQM": agg.iqm.round(3),
+            "IQM 95% CI": [f"[{a:.3f}, {b:.3f}]" for a, b in zip(agg.iqm_lo, agg.iqm_hi)],
+            "optimality gap": agg.optimality_gap.round(3),
+            "gap 95% CI": [f"[{a:.3f}, {b:.3f}]" for a, b in zip(agg.gap_lo, agg.gap_hi)],
+        }
+    )
+
+
 def _figure_blocks(study: Study, figdir: Path) -> list[Block]:
     palette = colours(list(dict.fromkeys(study.runs.label)))
     blocks = []
@@ -547,6 +353,7 @@ def make_report(
     tables = _tables(study, extra)
     for name, df in tables.items():
         io.write_csv(tabdir / f"{name}.csv", df)
-    blocks = _summary_blocks(study, tables, title) + _result_blocks(tables) + _figure_blocks(study, figdir)
+    blocks = _summary_blocks(study, tables, title) + _result_blocks(tables) + _aggregate_blocks(study, figdir)
+    blocks += _figure_blocks(study, figdir)
     blocks += _detail_blocks(study, tables) + _provenance_blocks(study, extra, out)
     return _write(blocks, out, figdir, title, markdown_copy)

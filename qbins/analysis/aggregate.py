@@ -1,0 +1,156 @@
+"""Aggregates over tasks with rliable (Agarwal et al. 2021, "Deep RL at the edge of the statistical
+precipice"): per-task normalised scores, IQM and optimality gap with stratified bootstrap 95% CIs,
+the probability of improvement, and performance profiles (score distributions) as a figure.
+
+rliable does the statistics; qbins only arranges the scores as rliable wants them: one
+``(runs, tasks)`` matrix per algorithm, every task with the same number of runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from qbins.errors import QbinsError
+
+
+def normalise(scores: pd.DataFrame, random: dict[str, float], reference: dict[str, float]) -> pd.DataFrame:
+    """Scores rescaled per task: (x - random) / (reference - random): a random policy is 0 and the
+    reference is 1 (MuJoCo: the published SAC at 1M steps)."""
+    out = scores.copy()
+    lo, hi = out.task.map(random), out.task.map(reference)
+    if lo.isna().any() or hi.isna().any():
+        missing = sorted(set(out.task[lo.isna() | hi.isna()]))
+        raise QbinsError(f"no random or reference score for tasks {missing}")
+    out["value"] = (out.value - lo) / (hi - lo)
+    return out
+
+
+def score_matrices(scores: pd.DataFrame) -> tuple[dict[str, np.ndarray], list[str], int]:
+    """``{label: (runs, tasks)}`` from long scores (task, label, seed, value) for the labels that ran
+    every task, each task cut to the seeds every such label has there (the lowest seed numbers), as
+    rliable's stratified bootstrap needs; also the tasks and the runs per task."""
+    tasks = sorted(set(scores.task))
+    labels = [lab for lab in dict.fromkeys(scores.label) if scores[scores.label == lab].task.nunique() == len(tasks)]
+    if not labels:
+        return {}, tasks, 0
+    per = scores[scores.label.isin(labels)].groupby(["label", "task"]).seed.nunique()
+    runs = int(per.min())
+    mats = {
+        lab: np.stack(
+            [
+                scores[(scores.label == lab) & (scores.task == t)].sort_values("seed").value.to_numpy()[:runs]
+                for t in tasks
+            ],
+            axis=1,
+        )
+        for lab in labels
+    }  # (runs, tasks)
+    return mats, tasks, runs
+
+
+def aggregates(normalised: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """rliable's aggregates over tasks: IQM and optimality gap with stratified bootstrap 95% CIs, from
+    ``{algorithm: (runs, tasks) normalised scores}``."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    def fn(x):
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_optimality_gap(x)])
+
+    point, ci = rly.get_interval_estimates(normalised, fn, reps=reps, random_state=np.random.RandomState(seed))
+    rows = []
+    for alg in normalised:
+        rows.append(
+            {
+                "algorithm": alg,
+                "iqm": point[alg][0],
+                "iqm_lo": ci[alg][0, 0],
+                "iqm_hi": ci[alg][1, 0],
+                "optimality_gap": point[alg][1],
+                "gap_lo": ci[alg][0, 1],
+                "gap_hi": ci[alg][1, 1],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def probability_of_improvement(
+    x: np.ndarray, y: np.ndarray, reps: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """P(X > Y) averaged over tasks (rliable), with its stratified bootstrap 95% CI; (runs, tasks) each."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    point, ci = rly.get_interval_estimates(
+        {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
+    )
+    lo, hi = np.asarray(ci["x,y"], float).ravel()
+    return float(np.asarray(point["x,y"]).ravel()[0]), float(lo), float(hi)
+
+
+def performance_profile(
+    normalised: dict[str, np.ndarray], path: str | Path, reps: int = 2000, seed: int = 0, title: str = ""
+) -> Path:
+    """rliable's performance profiles (the fraction of runs whose normalised score exceeds tau, with
+    stratified bootstrap 95% bands), plotted by rliable, saved as a PNG at ``path``. rliable's
+    bootstrap draws from NumPy's global stream: it is seeded here and restored after."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import library as rly
+    from rliable import plot_utils
+
+    values = np.concatenate([m.ravel() for m in normalised.values()])
+    taus = np.linspace(min(0.0, float(values.min())), max(1.0, float(values.max())), 101)
+    state = np.random.get_state()
+    try:
+        np.random.seed(seed)
+        profiles, cis = rly.create_performance_profile(normalised, taus, reps=reps)
+    finally:
+        np.random.set_state(state)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    plot_utils.plot_performance_profiles(
+        profiles, taus, performance_profile_cis=cis, ax=ax, xlabel=r"normalised score $\tau$", labelsize="medium"
+    )
+    ax.legend(list(normalised), loc="upper right", frameon=False)
+    if title:
+        ax.set_title(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def random_returns(study) -> dict[str, float]:
+    """Per task, the mean return of the study's warm-up episodes: whole episodes played by the uniformly
+    random policy before any update (the 0 of the paper tasks' normalisation)."""
+    m, c = study.metrics, study.configs
+    warm = c.groupby("env").warmup_steps.min()
+    ret = m[(m.split == "train") & (m.metric == "return")]
+    ret = ret[ret.step <= ret.env.map(warm)]
+    return ret.groupby("env").value.mean().to_dict()
+
+
+def paper_task_scores(study, labels: tuple[str, ...] | None = None) -> tuple[pd.DataFrame, str]:
+    """The study's final returns normalised per task: the random warm-up episodes' mean return is 0 and
+    the best agent's mean final return on that task is 1; with the rule as a sentence."""
+    r = study.runs
+    if labels is not None:
+        r = r[r.label.isin(labels)]
+    scores = pd.DataFrame({"task": r.env, "label": r.label, "seed": r.seed, "value": r.eval_return_mean})
+    random = random_returns(study)
+    best = scores.groupby(["task", "label"]).value.mean().groupby("task").max().to_dict()
+    tasks = [t for t in best if t in random and best[t] > random[t]]
+    rule = (
+        "Scores normalised per task: 0 is the mean return of the study's random warm-up episodes ("
+        + ", ".join(f"{t} {random[t]:,.1f}" for t in tasks)
+        + "), 1 the best agent's mean final return on that task ("
+        + ", ".join(f"{t} {best[t]:,.1f}" for t in tasks)
+        + ")"
+    )
+    return normalise(scores[scores.task.isin(tasks)], random, best), rule

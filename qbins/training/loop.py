@@ -1,0 +1,352 @@
+"""The one training loop shared by every agent: collect, update, evaluate, record, summarise.
+
+``train(config, out)`` is what ``qbins train`` runs; a single run is a population of one
+(``train_population``). Timings in the summary exclude evaluation and compilation. Every
+``checkpoint_every`` steps, at the next episode end, and on SIGINT or SIGTERM at the step it is at,
+the whole state of the run (networks, optimizers, replay buffer, every RNG, counters, metrics so
+far) is written atomically to ``out/resume.pt``; ``train(config, out, resume=True)`` continues from
+it and ends bit-identical to the uninterrupted run (timings aside).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from qbins.config import Config, check_device_available
+from qbins.errors import QbinsError
+from qbins.fastpath import ThreadShare, decide_compile
+from qbins.training.episodes import (
+    Episode,
+    check_finite_episode,
+    check_finite_step,
+    collect,
+    evaluate,
+    set_auto_support,
+    update,
+)
+from qbins.training.members import Member, episode_state, make_member, own_rng
+from qbins.training.recording import Progress, compile_time, sample_load, summarise
+from qbins.training.rundir import checkpoint, load_into, write_run
+from qbins.training.state import Clock, load_resume, save_resume
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the run; each unfinished seed wrote ``resume.pt`` at the step it was at."""
+
+    def __init__(self, signum: int, step: int, outs: list[Path]):
+        self.signum, self.step, self.outs = signum, step, outs
+        name = signal.Signals(signum).name
+        if outs:
+            how = "; ".join(f"qbins train --resume {str(o)!r}" for o in outs[:3]) + (" ..." if len(outs) > 3 else "")
+            msg = f"{name} at step {step}: resume.pt written; continue with {how}"
+        else:
+            msg = f"{name} at step {step}: the run had no output directory, nothing was saved"
+        super().__init__(msg)
+
+
+class Signals:
+    """SIGINT / SIGTERM set ``signum`` (the loop then saves and stops at the step's end); a second
+    one stops at once. Installed only in the main thread (elsewhere Python cannot)."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self.old: dict[int, Any] = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            if signum == signal.SIGINT:  # a second Ctrl-C: stop now, unsaved
+                raise KeyboardInterrupt
+            return  # a SIGTERM while saving (e.g. from the study that got the same Ctrl-C) changes nothing
+        self.signum = signum
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.old.items():
+            signal.signal(sig, handler)
+
+
+def train(
+    cfg: Config,
+    out: str | Path | None = None,
+    *,
+    progress: bool | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+) -> tuple[dict[str, Any], Any]:
+    """Train ``cfg.agent`` on ``cfg.env`` for ``cfg.steps`` steps (or ``cfg.episodes`` episodes);
+    write the run to ``out``. It is ``train_population([cfg], [out])``: a population of one.
+
+    ``out`` must not already hold a run unless ``overwrite`` (start again) or ``resume``
+    (continue from ``out/resume.pt``). Returns ``(summary, agent)``; the summary is also
+    written to ``out/summary.json``, last and atomically. A run that fails raises.
+    """
+    [(result, agent)] = train_population([cfg], [out], progress=progress, overwrite=overwrite, resume=resume)
+    if isinstance(result, BaseException):
+        raise result
+    return result, agent
+
+
+def train_population(
+    cfgs: Sequence[Config],
+    outs: Sequence[str | Path | None] | None = None,
+    *,
+    progress: bool | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+) -> list[tuple[dict[str, Any] | BaseException, Any]]:
+    """Train S seeds of one (task, agent) config in one process: a population.
+
+    ``cfgs`` must differ only in ``seed``. Each seed has its own env, replay buffer, RNG streams
+    (its torch stream is swapped in whenever it draws), episode bookkeeping, evaluation and run
+    directory ``outs[k]``, written exactly as ``train`` writes a single run. For S >= 2 the
+    updates of all seeds are one ``torch.func.vmap``-ed function over stacked networks
+    (``qbins.agents.compiled.PopulationUpdate``): seed k's results do not depend on which seeds
+    share its population (bit for bit among populations of one size; across sizes, up to the
+    rounding of differently shaped matmul kernels). A seed that fails (e.g. diverges) stops
+    alone. Returns ``(summary or the exception, agent)`` per seed, in order.
+    """
+    cfgs = list(cfgs)
+    outs = [None] * len(cfgs) if outs is None else [Path(o) if o is not None else None for o in outs]
+    if not cfgs or len(outs) != len(cfgs):
+        raise QbinsError(f"a population needs one out per config: got {len(cfgs)} configs, {len(outs)} outs")
+    base = cfgs[0]
+    for c in cfgs[1:]:
+        if c.replace(seed=base.seed) != base:
+            diff = next(k for k, v in c.to_dict().items() if k != "seed" and v != base.to_dict()[k])
+            raise QbinsError(f"a population's configs may differ only in seed: {diff} differs")
+    seeds = [c.seed for c in cfgs]
+    if len(set(seeds)) != len(seeds):
+        raise QbinsError(f"a population's seeds must differ: got {seeds}")
+    check_device_available(base.device)
+    saved = [load_resume(c, o) if resume else None for c, o in zip(cfgs, outs)]
+    if resume and len({s["loop"]["step"] for s in saved}) > 1:
+        steps = ", ".join(f"seed {c.seed}: {s['loop']['step']}" for c, s in zip(cfgs, saved))
+        raise QbinsError(f"cannot resume the population: its checkpoints are at different steps ({steps})")
+    torch.set_flush_denormal(True)  # Adam moments of dead ReLUs decay into slow subnormal floats
+    pinned = saved[0]["loop"].get("threads") if resume and base.threads == 0 else None
+    threads = ThreadShare(pinned or base.threads)  # resumed with threads=0: the count it had when it saved
+    try:
+        return _train(cfgs, outs, saved, threads, progress, overwrite, resume)
+    finally:
+        threads.close()
+
+
+def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
+    members = [make_member(c, o, s, overwrite, resume) for c, o, s in zip(cfgs, outs, saved)]
+    first, cfg = members[0], cfgs[0]
+    if first.state.compiled is not None:  # resumed: as the run decided when it started
+        compiled, compile_reason = first.state.compiled, first.state.compile_reason
+    else:
+        compiled, compile_reason = decide_compile(
+            cfg.compile, cfg.device, first.bound - min(cfg.warmup_steps, first.bound)
+        )
+    for m in members:
+        m.state.compiled, m.state.compile_reason = compiled, compile_reason
+        if m.state.precision is not None:
+            m.agent.precision = m.state.precision
+    population = None
+    if len(members) == 1:
+        first.rng = None  # the global stream is its own
+        if compiled and getattr(first.agent, "compiled", None) is None:
+            first.agent.enable_compile()
+    else:
+        from qbins.agents.compiled import PopulationUpdate
+
+        for m in members:
+            m.agent.compiled = None
+        population = PopulationUpdate([m.agent for m in members], compile=compiled)
+    if progress is not False and cfg.compile == "auto" and not compiled:
+        print(f"qbins: eager update: {compile_reason}", file=sys.stderr, flush=True)
+    seeds = ",".join(str(c.seed) for c in cfgs)
+    label = f"{cfg.agent}/{cfg.env}/seed{seeds}" if len(cfgs) == 1 else f"{cfg.agent}/{cfg.env}/seeds {seeds}"
+    bar = Progress(max(m.bound for m in members), label, progress, initial=first.state.step, warmup=cfg.warmup_steps)
+    compile_s = (lambda: population.compile_time_s) if population is not None else (lambda: compile_time(first.agent))
+    clock = Clock(first.state, compile_s)
+    for m in members:
+        m.ep = Episode(clock.now())
+        if m.saved_episode is not None:
+            e = m.saved_episode
+            m.ep.start_s, m.ep.ret, m.ep.length, m.ep.sums = e["start_s"], e["ret"], e["length"], dict(e["sums"])
+            m.ep.counts.update(e["counts"])
+        _guard(m, lambda m=m: check_finite_step(m.state.step, m.state.episode + 1, m.obs, 0.0))
+    extra = dict(compiled=compiled, compile_reason=compile_reason, population_size=len(members))
+    with Signals() as signals:
+        _loop(members, population, clock, extra, threads, bar, signals)
+    bar.close()
+    results = []
+    for m in members:
+        if population is not None:  # give the agent its own tensors again, as it was when it finished
+            for t in [*m.agent.parameters(), *m.agent.buffers()]:
+                t.data = t.data.clone()
+            if m.final is not None:
+                load_into(m.agent, m.final)
+        results.append((m.result, m.agent))
+    return results
+
+
+def _loop(members: list[Member], population, clock: Clock, extra, threads: ThreadShare, bar, signals) -> None:
+    """Step every unfinished seed in lockstep until all are done (or a signal stops them)."""
+    first = members[0]
+    while True:
+        if signals.signum is not None:
+            bar.close()
+            raise _interrupt(members, clock, signals.signum)
+        for m in members:
+            if m.result is None and not m.wants_more():
+                _finish(m, clock, extra)
+        active = [m for m in members if m.result is None]
+        if not active:
+            break
+        for m in active:
+            _guard(m, lambda m=m: _collect_step(m, clock))
+        _update_step([m for m in active if m.result is None], members, population)
+        running = [m for m in active if m.result is None]
+        save = bool(running) and all(m.ended and _checkpoint_due(m) for m in running)
+        for m in running:
+            _guard(m, lambda m=m, save=save: _after_step(m, clock, save))
+        if any(m.ended for m in running):
+            threads.refresh()
+        bar.update(max(m.state.step for m in active), first.state.last_return, first.last_eval)
+
+
+def _interrupt(members: list[Member], clock: Clock, signum: int) -> Interrupted:
+    """Write every unfinished seed's resume.pt at the step it is at (mid-episode); the error to raise."""
+    saved = []
+    for m in members:
+        if m.result is None and m.out is not None:
+            m.state.last_checkpoint = m.state.step
+            _guard(
+                m,
+                lambda m=m: save_resume(
+                    m.out, m.cfg, m.state, clock, m.agent, m.buffer, m.env, m.sampler, episode_state(m)
+                ),
+            )
+            if m.tb is not None:
+                m.tb.flush()
+            saved.append(m.out)
+    return Interrupted(signum, max(m.state.step for m in members), saved)
+
+
+def _guard(m: Member, fn) -> None:
+    """Run one of a seed's steps; an exception stops that seed alone (its result is the exception)."""
+    try:
+        with own_rng(m):
+            fn()
+    except Exception as e:  # a diverged or failing seed must not stop the others
+        m.result = e
+        for env in (m.env, m.eval_env):
+            env.close()
+        if m.tb is not None:
+            m.tb.close()
+
+
+def _checkpoint_due(m: Member) -> bool:
+    every = m.cfg.checkpoint_every
+    return m.out is not None and bool(every) and m.state.step - m.state.last_checkpoint >= every
+
+
+def _collect_step(m: Member, clock: Clock) -> None:
+    cfg, state = m.cfg, m.state
+    state.step += 1
+    step = state.step
+    m.obs, reward, terminated, truncated = collect(cfg, m.env, m.agent, m.buffer, m.obs, step, state.episode + 1)
+    m.ended, m.terminated = bool(terminated or truncated), bool(terminated)
+    m.ep.add_step(reward)
+    if cfg.support == "auto" and step <= cfg.warmup_steps:
+        set_auto_support(state, m.agent, cfg, step, float(reward), m.ended)
+    if step == cfg.warmup_steps:
+        state.learn_start_s = clock.now()
+
+
+def _update_step(active: list[Member], members: list[Member], population) -> None:
+    """One gradient update for every seed past its warm-up: its own agent's in a population of one,
+    one vmapped update of all seeds otherwise (finished seeds' slices run on, discarded)."""
+    ready = [m for m in active if m.state.step > m.cfg.warmup_steps and len(m.buffer) >= m.cfg.batch_size]
+    if population is None:
+        for m in ready:
+            m.ep.add_update(update(m.cfg, m.agent, m.buffer, m.sampler, m.state.step))
+        return
+    if not ready:
+        return
+    for m in ready:
+        with own_rng(m):
+            m.inputs = m.agent.update_inputs(m.buffer.sample(m.cfg.batch_size, m.sampler))
+    flags = {m.inputs[1] for m in ready}
+    if len(flags) > 1:
+        raise QbinsError("the population's seeds are out of step (their policy-delay phases differ)")
+    # The running seeds decide the actor flag; a stopped or finished seed's slice runs on a running
+    # seed's inputs (its results are discarded), never on its own stale ones.
+    filler = ready[0].inputs
+    metrics = population([m.inputs if m in ready else filler for m in members], flag=flags.pop())
+    for i, m in enumerate(members):
+        if m in ready:
+            m.ep.add_update({k: v[i] for k, v in metrics.items()})
+
+
+def _after_step(m: Member, clock: Clock, save: bool) -> None:
+    """Episode end (record, checkpoint, reset) and periodic evaluation of one seed."""
+    cfg, state, step = m.cfg, m.state, m.state.step
+    if m.ended:  # record the episode
+        ep_time = clock.now() - m.ep.start_s
+        state.train_time_s += ep_time
+        state.episode += 1
+        metrics = m.ep.metrics(ep_time, state.train_time_s)
+        check_finite_episode(step, state.episode, metrics, m.agent)
+        m.record("train", step, state.episode, state.train_time_s, metrics)
+        m.buffer.end_episode(m.terminated)
+        state.last_return = m.ep.ret
+        if step > cfg.warmup_steps:
+            sample_load(state)
+    if cfg.eval_every and step % cfg.eval_every == 0:
+        t0 = time.perf_counter()
+        metrics = evaluate(cfg, m.agent, m.eval_env, step)
+        clock.eval_s += time.perf_counter() - t0
+        m.record("eval", step, state.episode, state.train_time_s, metrics)
+        m.last_eval = float(metrics["return_mean"])
+    if m.ended:  # checkpoint before the reset (the env's RNG is then all its state)
+        if save:
+            state.last_checkpoint = step
+            save_resume(m.out, cfg, state, clock, m.agent, m.buffer, m.env, m.sampler)
+        m.reset_seed, m.reset_env_rng = None, dict(m.env.unwrapped.np_random.bit_generator.state)
+        m.obs, _ = m.env.reset()
+        check_finite_step(step, state.episode + 1, m.obs, 0.0)
+        m.agent.reset_noise()
+        m.ep = Episode(clock.now())
+
+
+def _finish(m: Member, clock: Clock, extra: dict[str, Any]) -> None:
+    """Final test, summary and run files of one seed (its test episodes count as evaluation time)."""
+    t0 = time.perf_counter()
+
+    def finish() -> None:
+        cfg, agent = m.cfg, m.agent
+        if m.ep.length:
+            m.state.train_time_s += clock.now() - m.ep.start_s
+        summary = summarise(cfg, m.state, clock, agent, m.eval_env)
+        summary.update(**extra, precision_used=agent.precision)
+        if agent.precision != cfg.precision:
+            summary["warnings"] = [*summary.get("warnings", []), agent.precision_reason]
+        m.env.close()
+        m.eval_env.close()
+        m.final = checkpoint(agent, cfg)
+        if m.out is not None:
+            write_run(m.out, m.state.rows, summary, m.final)
+        if m.tb is not None:
+            m.tb.close()
+        m.result = summary
+
+    _guard(m, finish)
+    clock.eval_s += time.perf_counter() - t0

@@ -1,0 +1,78 @@
+"""The run directory: which files make a run, refusing or clearing a directory that holds one,
+writing a finished run's files, and the checkpoint of an agent."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+
+from qbins import io
+from qbins.config import Config
+from qbins.errors import QbinsError
+
+RESUME_FILE = "resume.pt"
+METRIC_COLUMNS = ["split", "step", "episode", "wall_time_s", "metric", "value"]
+
+
+RUN_FILES = ("config.json", "summary.json", "metrics.csv", "checkpoint.pt", RESUME_FILE, "tb", "error.json")
+
+
+def prepare_run_dir(out: Path, overwrite: bool) -> None:
+    """Refuse a directory that already holds a run (unless ``overwrite``: then remove its run files)."""
+    if not out.exists():
+        return
+    io.remove_stale_temps(out)
+    if not out.is_dir():
+        raise QbinsError(f"--out {str(out)!r} is a file: give a directory")
+    found = [name for name in RUN_FILES if (out / name).exists()]
+    if found and not overwrite:
+        raise QbinsError(
+            f"{str(out)!r} already holds a run ({', '.join(found)}): pass --force to overwrite it, "
+            f"--resume {str(out)!r} to continue it, or choose another --out"
+        )
+    for name in found:
+        p = out / name
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def write_run(out: Path, rows: list[dict[str, Any]], summary: dict[str, Any], ckpt: dict[str, Any]) -> None:
+    """The run's files; summary.json last (its presence means the run finished)."""
+    io.write_csv(out / "metrics.csv", pd.DataFrame(rows, columns=METRIC_COLUMNS))
+    io.write_torch(out / "checkpoint.pt", ckpt)
+    io.write_json(out / "summary.json", summary)
+    (out / RESUME_FILE).unlink(missing_ok=True)  # the run is finished: its resume state is not needed
+
+
+def own_copy(obj):
+    """Tensors cloned (a population's tensors are views of stacks: saved as they are, every seed's
+    file would hold the whole stack)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().clone()
+    if isinstance(obj, dict):
+        return {k: own_copy(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(own_copy(v) for v in obj)
+    return obj
+
+
+def checkpoint(agent, cfg: Config) -> dict[str, Any]:
+    return {
+        "config": cfg.to_dict(),
+        "obs_dim": agent.obs_dim,
+        "act_dim": agent.act_dim,
+        "state_dict": own_copy(agent.state_dict()),
+        "extra_state": own_copy(agent.extra_state()),
+    }
+
+
+def load_into(agent, ckpt: dict[str, Any]) -> None:
+    """Load a ``checkpoint`` dict into a freshly built agent (and rebuild its compiled update,
+    which holds the optimizers' state tensors)."""
+    agent.load_state_dict(ckpt["state_dict"])
+    agent.load_extra_state(ckpt["extra_state"])
+    if getattr(agent, "compiled", None) is not None:
+        agent.enable_compile()

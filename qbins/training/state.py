@@ -1,0 +1,147 @@
+"""The state a run carries from step to step, all of which goes into ``resume.pt``: the loop's
+counters (``LoopState``), its clock, every RNG stream, and writing and reading the resume point."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from qbins import io
+from qbins.config import Config
+from qbins.errors import QbinsError
+from qbins.training.rundir import RESUME_FILE, checkpoint
+
+
+def seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+
+
+@dataclass
+class LoopState:
+    step: int = 0
+    episode: int = 0
+    last_return: float | None = None
+    last_checkpoint: int = 0  # step of the last resume checkpoint
+    train_time_s: float = 0.0  # sum of the training episodes' times
+    loop_s_before: float = 0.0  # loop seconds (no evaluation, no compilation) of earlier sessions
+    compile_s_before: float = 0.0
+    eval_s_before: float = 0.0
+    learn_start_s: float | None = None  # loop seconds when the warm-up ended
+    warmup_rewards: list[float] = field(default_factory=list)  # for support=auto only
+    warmup_ends: list[int] = field(default_factory=list)  # index of each warm-up episode's last transition
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    # what the run decided when it started (a resumed run keeps it: other choices change the bits)
+    compiled: bool | None = None
+    compile_reason: str | None = None
+    precision: str | None = None
+    threads: int | None = None  # torch threads when the resume point was written
+    # how busy the machine was while the run learned, sampled at its episode ends (``machine_load``)
+    load_samples: int = 0
+    load_avg_sum: float = 0.0
+    runnable_sum: float = 0.0
+    runnable_samples: int = 0
+
+
+class Clock:
+    """Loop seconds: wall time of this session less evaluation and compilation, plus earlier sessions'."""
+
+    def __init__(self, state: LoopState, compile_s):
+        self.state, self.compile_s, self.t0, self.eval_s = state, compile_s, time.perf_counter(), 0.0
+
+    def now(self) -> float:
+        return self.state.loop_s_before + time.perf_counter() - self.t0 - self.eval_s - self.compile_s()
+
+
+def rng_state(env, sampler: torch.Generator) -> dict[str, Any]:
+    np_state = np.random.get_state()
+    cuda = torch.cuda.is_available() and torch.cuda.is_initialized()
+    return {
+        **({"cuda": torch.cuda.get_rng_state()} if cuda else {}),
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.as_tensor(np_state[1].astype(np.int64)), *np_state[2:]],
+        "sampler": sampler.get_state(),
+        "env": env.unwrapped.np_random.bit_generator.state,
+        "action_space": env.action_space.np_random.bit_generator.state,
+    }
+
+
+def set_rng_state(rng: dict[str, Any], env, sampler: torch.Generator) -> None:
+    torch.set_rng_state(rng["torch"])
+    if "cuda" in rng and torch.cuda.is_available():
+        torch.cuda.set_rng_state(rng["cuda"])
+    name, keys, *rest = rng["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
+    sampler.set_state(rng["sampler"])
+    env.unwrapped.np_random.bit_generator.state = rng["env"]
+    env.action_space.np_random.bit_generator.state = rng["action_space"]
+
+
+def get_torch_rng(device: str):
+    """The torch RNG state a seed draws from: the CPU generator's, and on CUDA also its device's
+    (exploration noise, target smoothing and SAC's noise are drawn there)."""
+    cpu = torch.get_rng_state()
+    if torch.device(device).type != "cuda":
+        return cpu
+    return (cpu, torch.cuda.get_rng_state(torch.device(device)))
+
+
+def set_torch_rng(state, device: str) -> None:
+    if isinstance(state, tuple):
+        torch.set_rng_state(state[0])
+        torch.cuda.set_rng_state(state[1], torch.device(device))
+    else:
+        torch.set_rng_state(state)
+
+
+def save_resume(
+    out: Path, cfg: Config, state: LoopState, clock: Clock, agent, buffer, env, sampler, episode=None
+) -> None:
+    """Everything the run needs to continue; ``episode``: the unfinished episode (written on a
+    signal, mid-episode), which the resumed run replays from its reset to the same state."""
+    snapshot = asdict(state)
+    snapshot.update(
+        loop_s_before=clock.now(),
+        compile_s_before=state.compile_s_before + clock.compile_s(),
+        eval_s_before=state.eval_s_before + clock.eval_s,
+        threads=torch.get_num_threads(),
+        precision=agent.precision,
+    )
+    io.write_torch(
+        out / RESUME_FILE,
+        {
+            "config": cfg.to_dict(),
+            "loop": snapshot,
+            "agent": checkpoint(agent, cfg),
+            "buffer": buffer.state_dict(),
+            "rng": rng_state(env, sampler),
+            **({"episode": episode} if episode is not None else {}),
+        },
+    )
+
+
+def load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
+    if out is None or not (out / RESUME_FILE).is_file():
+        raise QbinsError(f"cannot resume {str(out)!r}: it has no {RESUME_FILE} (checkpoint_every=0, or killed early)")
+    saved = load_torch(out / RESUME_FILE)
+    if Config.from_dict(saved["config"]) != cfg:
+        raise QbinsError(f"cannot resume {str(out)!r}: its {RESUME_FILE} was written with another config")
+    return saved
+
+
+def load_torch(path: Path) -> dict[str, Any]:
+    """``torch.load`` with ``weights_only=True`` (a checkpoint never runs code); any unreadable,
+    truncated or unsafe file raises one QbinsError naming it."""
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle, zip and torch errors all mean the same thing to a user
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise QbinsError(f"cannot load {str(path)!r}: not a valid qbins checkpoint ({reason[:200]})") from None
+    if not isinstance(obj, dict):
+        raise QbinsError(f"cannot load {str(path)!r}: not a valid qbins checkpoint (got {type(obj).__name__})")
+    return obj
