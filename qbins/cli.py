@@ -249,7 +249,7 @@ def _add_train(sub) -> None:
     t.add_argument("--env", default=None, help="Gymnasium id with a Box action space (default Pendulum-v1)")
     t.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
     t.add_argument("--steps", type=int, default=None, help="env steps (default: the task preset's budget)")
-    t.add_argument("--out", default=None, help="run directory to write")
+    t.add_argument("--out", default=None, help="run directory to write (required unless --dry-run or --resume)")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
     t.add_argument("--no-eval", action="store_true", help="skip periodic and final evaluation (for timing)")
     c = t.add_mutually_exclusive_group()
@@ -406,6 +406,9 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("default")
     # Box2D's SWIG bindings, imported by Gymnasium, warn about their own types on Python >= 3.12: not ours to fix
     warnings.filterwarnings("ignore", r"builtin type (SwigPy\w+|swigvarlink) has no __module__", DeprecationWarning)
+    # torch.compile's inductor imports torch.fx.experimental.optimization, which imports torch.utils.mkldnn,
+    # whose classes use the deprecated torch.jit.script_method: torch's own import, not a call of ours
+    warnings.filterwarnings("ignore", r"`torch\.jit\.script_method` is deprecated", DeprecationWarning, r"torch\.jit")
     warnings.showwarning = _show_warning
     if threading.current_thread() is threading.main_thread():  # SIGTERM stops as Ctrl-C does: saved, resumable
         signal.signal(signal.SIGTERM, _sigterm)

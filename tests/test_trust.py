@@ -167,6 +167,16 @@ def test_cli_warnings_are_one_line_and_box2d_is_quiet():
     assert "Swig" not in p.stderr and "swigvarlink" not in p.stderr and "DeprecationWarning" not in p.stderr
 
 
+def test_torch_compiles_deprecation_warning_is_filtered_by_the_cli():
+    # inductor imports this module while compiling; it warns at import (torch's own use of torch.jit.script_method)
+    imp = "import torch.fx.experimental.optimization"
+    plain = subprocess.run([sys.executable, "-W", "default", "-c", imp], capture_output=True, text=True)
+    assert "script_method` is deprecated" in plain.stderr  # the cause is still there: the filter is not idle
+    code = f"from qbins.cli import main; main(['train', '--dry-run', '--steps', '0']); {imp}"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0 and "DeprecationWarning" not in p.stderr, p.stderr
+
+
 def test_evaluate_has_threads_and_shows_its_defaults():
     h = _cli("evaluate", "--help").stdout
     h = " ".join(h.split())  # argparse wraps lines

@@ -25,6 +25,7 @@ from qbins.analysis.paper_claims import (  # noqa: F401 (CLAIMS, Claim, SOLVED: 
     TIME_METRICS,
     Claim,
 )
+from qbins.analysis.timing import BUSY_LOAD, machine, machine_state, timing_group  # noqa: F401 (also read here)
 
 NM = "not measurable at this scale"
 LARGER, SMALLER = "larger than claimed", "smaller than claimed"
@@ -93,51 +94,6 @@ def _mean(study, col: str, label: str, env: str | None = None) -> float:
 
 def _envs(study, *labels) -> list[str]:
     return [e for e in dict.fromkeys(study.runs.env) if all(len(_runs(study, lab, e)) for lab in labels)]
-
-
-def _machine(runs: pd.DataFrame) -> pd.Series:
-    """The CPU each run was timed on (``cpu`` in its summary; "unrecorded" where it has none)."""
-    if "cpu" not in runs:
-        return pd.Series("unrecorded", index=runs.index)
-    return runs.cpu.where(runs.cpu.notna(), "unrecorded").astype(str)
-
-
-BUSY_LOAD = 0.5  # a mean load average above the run's own threads + this: the machine was busy
-
-
-def machine_state(runs: pd.DataFrame) -> pd.Series:
-    """'quiet', 'busy' or 'load unrecorded' per run: busy when the mean 1-minute load average over its
-    episode ends (``load_avg``) exceeds its torch threads by more than ``BUSY_LOAD``, i.e. another job
-    wanted a CPU about half the time or more. (``runnable_avg``, the snapshot of runnable tasks, is
-    recorded but not used: it counts the run's own threads, and TensorBoard's writer wakes at every
-    episode end, when it is sampled: the timing study's runs, alone on the machine, read 1.0-2.0.)"""
-    if "load_avg" not in runs:
-        return pd.Series("load unrecorded", index=runs.index)
-    threads = runs.torch_threads.fillna(1) if "torch_threads" in runs else 1
-    busy = runs.load_avg > threads + BUSY_LOAD
-    state = pd.Series(np.where(busy, "busy", "quiet"), index=runs.index)
-    return state.where(runs.load_avg.notna(), "load unrecorded")
-
-
-def timing_group(runs: pd.DataFrame) -> pd.Series:
-    """The conditions each run was timed in, as one label: CPU model and flags, compiled or eager, torch
-    threads, precision, population size, qbins version and whether the machine was busy. Times are
-    compared only within one group (``_pair_runs``)."""
-
-    def col(name: str) -> pd.Series:
-        if name not in runs:
-            return pd.Series("?", index=runs.index)
-        return runs[name].astype(object).where(runs[name].notna(), "?").astype(str)
-
-    cpu = _machine(runs)
-    flags = col("cpu_flags").replace({"": "no listed flags", "?": "flags unrecorded"})
-    compiled = col("compiled").map({"True": "compiled", "False": "eager", "1": "compiled", "0": "eager"}).fillna("?")
-    threads = col("torch_threads").str.replace(r"\.0$", "", regex=True)
-    size = col("population_size").replace({"?": "1"}).str.replace(r"\.0$", "", regex=True)
-    return (
-        cpu + " [" + flags + "], " + compiled + ", " + threads + " thread(s), " + col("precision_used")
-        + ", population " + size + ", qbins " + col("qbins_version") + ", " + machine_state(runs)
-    )  # fmt: skip
 
 
 def _pair_runs(study, metric: str, a: str, b: str, env: str) -> tuple[pd.Series, pd.Series, str]:

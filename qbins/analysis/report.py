@@ -18,6 +18,7 @@ import pandas as pd
 
 from qbins import io
 from qbins.analysis import claims as claims_mod
+from qbins.analysis import timing
 from qbins.analysis.figures import colours, task_figures
 from qbins.analysis.load import Study, load_study
 from qbins.analysis.render import Block, to_html, to_markdown  # noqa: F401  (re-exported)
@@ -121,7 +122,7 @@ def _machines_text(study: Study, extra: tuple[Study, ...] = ()) -> str:
     """The CPUs the runs were timed on, counted, and how times are compared."""
 
     def counts(st: Study) -> str:
-        c = claims_mod._machine(st.runs).value_counts()
+        c = timing.machine(st.runs).value_counts()
         return ", ".join(f"{k} ({n} runs)" for k, n in c.items())
 
     text = f"CPUs the runs trained on (from their summaries): {counts(study)}"

@@ -8,7 +8,7 @@ import pandas as pd
 
 from qbins.agents import AGENTS
 from qbins.analysis import claims as claims_mod
-from qbins.analysis import stats
+from qbins.analysis import stats, timing
 from qbins.analysis.load import Study
 from qbins.evaluation import volatility
 
@@ -62,7 +62,7 @@ def add_derived(study: Study) -> Study:
 def time_per_step(study: Study) -> pd.DataFrame:
     """Milliseconds per training step and per learning episode, per task, agent and the CPU the runs
     were timed on, with each agent's ratio to SAC's runs on the same task and CPU."""
-    r = study.runs.assign(cpu=claims_mod._machine(study.runs))
+    r = study.runs.assign(cpu=timing.machine(study.runs))
     g = r.groupby(["env", "label", "cpu"], sort=False)
     t = g[["s_per_step", "train_time_per_episode_s"]].mean().reset_index()
     t.insert(3, "runs", g.seed.count().to_numpy())
