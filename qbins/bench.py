@@ -191,6 +191,36 @@ def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
 DEFAULT_VARIANTS = ("ce", "ce+eager", "kl", "sac", "sac+eager", "td3", "ctd4", "ce+bf16")
 
 
+def _time_contender(name, fn, agent, repeats: int, updates: int, peak: float, peak_bf16: float) -> dict[str, Any]:
+    """One bench row: the median env steps/s of ``repeats`` calls of ``fn`` (None: not installed), and
+    for a qbins variant ``agent`` = (name, options) its update rate and share of the matmul peak."""
+    rates = []
+    for _ in range(repeats):
+        r = fn()
+        if r is None:
+            break
+        rates.append(r)
+    if not rates:
+        return {"contender": name, "note": "not installed: skipped"}
+    row = {
+        "contender": name,
+        "env_steps_per_s": statistics.median(rates),
+        "min": min(rates),
+        "max": max(rates),
+        "repeats": len(rates),
+    }
+    if agent is not None:
+        ups = [update_rate(agent[0], updates, **agent[1]) for _ in range(repeats)]
+        flops = update_flops(agent[0], **agent[1])
+        top = peak_bf16 if agent[1].get("precision") == "bf16" else peak  # the variant's own precision
+        row.update(
+            updates_per_s=statistics.median(ups),
+            mflop_per_update=flops / 1e6,
+            roofline_pct=100 * flops * statistics.median(ups) / (top * 1e9),
+        )
+    return row
+
+
 def run_bench(
     agents=DEFAULT_VARIANTS,
     steps: int = 2000,
@@ -220,34 +250,12 @@ def run_bench(
         contenders += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
         contenders += [(f"sbx {x}", lambda x=x: sbx_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
     for name, fn, agent in contenders:
-        rates = []
-        for _ in range(repeats):
-            r = fn()
-            if r is None:
-                break
-            rates.append(r)
-        if not rates:
-            rows.append({"contender": name, "note": "not installed: skipped"})
-            print(f"{name}: not installed, skipped", flush=True)
-            continue
-        row = {
-            "contender": name,
-            "env_steps_per_s": statistics.median(rates),
-            "min": min(rates),
-            "max": max(rates),
-            "repeats": len(rates),
-        }
-        if agent is not None:
-            ups = [update_rate(agent[0], updates, **agent[1]) for _ in range(repeats)]
-            flops = update_flops(agent[0], **agent[1])
-            top = peak_bf16 if agent[1].get("precision") == "bf16" else peak  # the variant's own precision
-            row.update(
-                updates_per_s=statistics.median(ups),
-                mflop_per_update=flops / 1e6,
-                roofline_pct=100 * flops * statistics.median(ups) / (top * 1e9),
-            )
+        row = _time_contender(name, fn, agent, repeats, updates, peak, peak_bf16)
         rows.append(row)
-        print(json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+        if "note" in row:
+            print(f"{name}: not installed, skipped", flush=True)
+        else:
+            print(json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
     table = pd.DataFrame(rows)
     ref = table.loc[table.contender == "SB3 SAC", "env_steps_per_s"]
     if len(ref) and pd.notna(ref.iloc[0]):
