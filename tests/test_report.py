@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
-from qbins.analysis import stats
+from qbins.analysis import report, stats
 from qbins.analysis.claims import NM
 from qbins.analysis.load import load_study
 from qbins.analysis.report import claims, group_ce_kl, make_report
@@ -140,8 +140,13 @@ def test_scale_gives_the_range_of_seeds_when_agents_differ(tmp_path):
     (tmp_path / "a" / "Pendulum-v1" / "ce").rename(tmp_path / "b" / "Pendulum-v1" / "ce")
     results = pd.concat([pd.read_csv(tmp_path / d / "results.csv") for d in ("a", "b")])
     results.to_csv(tmp_path / "b" / "results.csv", index=False)
-    scale = claims(load_study(tmp_path / "b")).scale.iloc[0]
-    assert scale.startswith("1 task(s), 2-5 seeds (sac 2), "), scale
+    study = load_study(tmp_path / "b")
+    scale = claims(study).scale.iloc[0]
+    assert scale.startswith("1 task(s), 2-5 seeds (ce 5, sac 2), "), scale
+    # an agent with more seeds on one task shows its range, not only the tasks where it has fewer
+    other = study.runs[study.runs.label == "ce"].head(3).assign(env="LunarLanderContinuous-v3")
+    study.runs = pd.concat([study.runs, other], ignore_index=True)
+    assert report._scale(study).startswith("2 task(s), 2-5 seeds (ce 3-5, sac 2), "), report._scale(study)
 
 
 def test_markdown_escapes_a_pipe_inside_a_cell(tmp_path):

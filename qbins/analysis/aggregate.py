@@ -8,12 +8,23 @@ rliable does the statistics; qbins only arranges the scores as rliable wants the
 
 from __future__ import annotations
 
+import contextlib
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from qbins.errors import QbinsError
+
+
+@contextlib.contextmanager
+def _quiet_bootstrap():
+    """rliable hands ``arch``'s bootstrap a NumPy RandomState, which arch >= 7 warns about at every call
+    (a FutureWarning about its own API): the draws are as seeded, so the warning is only noise."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", r"random_state is deprecated", FutureWarning)
+        yield
 
 
 def normalise(scores: pd.DataFrame, random: dict[str, float], reference: dict[str, float]) -> pd.DataFrame:
@@ -60,7 +71,8 @@ def aggregates(normalised: dict[str, np.ndarray], reps: int = 2000, seed: int = 
     def fn(x):
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_optimality_gap(x)])
 
-    point, ci = rly.get_interval_estimates(normalised, fn, reps=reps, random_state=np.random.RandomState(seed))
+    with _quiet_bootstrap():
+        point, ci = rly.get_interval_estimates(normalised, fn, reps=reps, random_state=np.random.RandomState(seed))
     rows = []
     for alg in normalised:
         rows.append(
@@ -84,9 +96,10 @@ def probability_of_improvement(
     from rliable import library as rly
     from rliable import metrics
 
-    point, ci = rly.get_interval_estimates(
-        {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
-    )
+    with _quiet_bootstrap():
+        point, ci = rly.get_interval_estimates(
+            {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
+        )
     lo, hi = np.asarray(ci["x,y"], float).ravel()
     return float(np.asarray(point["x,y"]).ravel()[0]), float(lo), float(hi)
 
@@ -109,7 +122,8 @@ def performance_profile(
     state = np.random.get_state()
     try:
         np.random.seed(seed)
-        profiles, cis = rly.create_performance_profile(normalised, taus, reps=reps)
+        with _quiet_bootstrap():
+            profiles, cis = rly.create_performance_profile(normalised, taus, reps=reps)
     finally:
         np.random.set_state(state)
     fig, ax = plt.subplots(figsize=(6.5, 4))

@@ -58,9 +58,9 @@ def _scale(study: Study, envs=None) -> str:
         return "-"
     per = r.groupby(["env", "label"]).seed.nunique()  # seeds per (task, agent)
     seeds = (f"{per.min()}" if per.min() == per.max() else f"{per.min()}-{per.max()}") + " seeds"
-    if per.min() != per.max():  # name the agents with fewer seeds than the most
-        few = per[per < per.max()].groupby(level="label").agg(["min", "max"])
-        seeds += " (" + ", ".join(f"{k} {a}" + (f"-{b}" if b != a else "") for k, (a, b) in few.iterrows()) + ")"
+    if per.min() != per.max():  # each agent's seeds per task, its fewest to its most
+        each = per.groupby(level="label").agg(["min", "max"])
+        seeds += " (" + ", ".join(f"{k} {a}" + (f"-{b}" if b != a else "") for k, (a, b) in each.iterrows()) + ")"
     c = study.configs if envs is None else study.configs[study.configs.env.isin(envs)]
     eps = sorted({int(e) for e in c.get("episodes", pd.Series(dtype=float)).fillna(0)} - {0})
     if eps:
