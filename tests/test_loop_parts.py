@@ -109,3 +109,20 @@ def test_explicit_threads_are_never_changed(tmp_path):
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_the_progress_line_marks_the_warm_up_and_leaves_compilation_out_of_its_rate(monkeypatch, capsys):
+    from qbins.training import recording
+
+    clock = {"t": 0.0, "compile": 0.0}
+    monkeypatch.setattr(recording.time, "perf_counter", lambda: clock["t"])
+    bar = recording.Progress(100, "ce/Pendulum-v1/seed1", True, warmup=20, compile_s=lambda: clock["compile"])
+    for step, dt, compiling in ((20, 0.01, 0.0), (40, 12.0, 10.0), (60, 2.0, 0.0)):
+        clock["t"] += dt
+        clock["compile"] += compiling
+        bar.update(step, -1200.0 if step > 20 else None)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[0] == "ce/Pendulum-v1/seed1 step 20/100 2000 steps/s (warm-up) ETA 0s last_return n/a last_eval n/a"
+    # 20 steps in 12 s of which 10 s compiling: 10 steps/s, and the line says what compiling took
+    assert lines[1].startswith("ce/Pendulum-v1/seed1 step 40/100 10 steps/s (compiling took 10.0 s) ETA 6s"), lines[1]
+    assert lines[2].startswith("ce/Pendulum-v1/seed1 step 60/100 10 steps/s ETA 4s last_return -1200.0"), lines[2]

@@ -172,8 +172,9 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
         print(f"qbins: eager update: {compile_reason}", file=sys.stderr, flush=True)
     seeds = ",".join(str(c.seed) for c in cfgs)
     label = f"{cfg.agent}/{cfg.env}/seed{seeds}" if len(cfgs) == 1 else f"{cfg.agent}/{cfg.env}/seeds {seeds}"
-    bar = Progress(max(m.bound for m in members), label, progress, initial=first.state.step, warmup=cfg.warmup_steps)
     compile_s = (lambda: population.compile_time_s) if population is not None else (lambda: compile_time(first.agent))
+    bound = max(m.bound for m in members)
+    bar = Progress(bound, label, progress, initial=first.state.step, warmup=cfg.warmup_steps, compile_s=compile_s)
     clock = Clock(first.state, compile_s)
     for m in members:
         m.ep = Episode(clock.now())

@@ -50,12 +50,15 @@ class Progress:
     Both show the same numbers: the env step, the rate in env steps per wall-clock second smoothed over
     the recent steps (tqdm's moving average; the plain line: over the steps since its previous line,
     marked "warm-up" while the actions are random), the ETA at that rate, and the returns of the last
-    training episode and of the last evaluation. The rate includes evaluation and compilation: it is
-    what the ETA needs. The run's speed is the summary's ``learn_steps_per_s`` (learning steps per
-    second after the warm-up, evaluation and compilation excluded)."""
+    training episode and of the last evaluation. The plain line's rate includes evaluation but not
+    compilation (a one-off cost: the line whose interval compiled says how long it took), so that the
+    ETA holds. The run's speed is the summary's ``learn_steps_per_s`` (learning steps per second after
+    the warm-up, evaluation and compilation excluded). ``compile_s``: the run's compile seconds so far."""
 
-    def __init__(self, total: int, label: str, enabled: bool | None, initial: int = 0, warmup: int = 0):
+    def __init__(self, total: int, label: str, enabled: bool | None, initial: int = 0, warmup: int = 0, compile_s=None):
         self.total, self.label, self.warmup = total, label, warmup
+        self.compile_s = compile_s or (lambda: 0.0)
+        self.last_compile = self.compile_s()
         self.enabled = True if enabled is None else enabled
         self.tty = self.enabled and sys.stderr.isatty()
         self.bar = None
@@ -80,11 +83,12 @@ class Progress:
             if step % 200 == 0:
                 self.bar.set_postfix_str(self._returns(last_return, last_eval))
         elif step % self.every == 0 or step == self.total:
-            now = time.perf_counter()
-            rate = (step - self.last_step) / max(now - self.last_t, 1e-9)
-            self.last_t, self.last_step = now, step
+            now, compiled = time.perf_counter(), self.compile_s()
+            took = compiled - self.last_compile  # compiling in this interval: not part of the rate
+            rate = (step - self.last_step) / max(now - self.last_t - took, 1e-9)
+            self.last_t, self.last_step, self.last_compile = now, step, compiled
             eta = (self.total - step) / rate if rate > 0 else float("nan")
-            phase = " (warm-up)" if step <= self.warmup else ""
+            phase = " (warm-up)" if step <= self.warmup else f" (compiling took {took:.1f} s)" if took > 0 else ""
             print(
                 f"{self.label} step {step:,}/{self.total:,} {rate:.0f} steps/s{phase} ETA {_duration(eta)} "
                 f"{self._returns(last_return, last_eval)}",
