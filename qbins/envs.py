@@ -59,12 +59,35 @@ def is_mujoco(env_id: str) -> bool:
     return isinstance(entry, str) and entry.startswith("gymnasium.envs.mujoco")
 
 
+# Gymnasium's HalfCheetah v4/v5 XML still uses this compiler attribute; MuJoCo >= 3.3 warns on every load
+_MUJOCO_NOISE = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def _mujoco_warning(message: str) -> None:
+    if not message.startswith(_MUJOCO_NOISE):
+        print(f"WARNING: {message}", file=sys.stderr, flush=True)  # as MuJoCo's own handler prints it
+
+
+def _quiet_mujoco() -> None:
+    """Route MuJoCo's warnings through a handler that drops the deprecation notices of Gymnasium's own
+    model files (not the user's to fix) and prints every other warning as MuJoCo would."""
+    import mujoco
+
+    if mujoco.get_mju_user_warning() is not _mujoco_warning:
+        mujoco.set_mju_user_warning(_mujoco_warning)
+
+
 def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     """Make ``env_id`` with actions rescaled from [-1, 1] to its bounds; float32 observations."""
     env_id = canonical_env_id(env_id)
     check_env_id(env_id)
     try:
-        env = gym.make(env_id)
+        with warnings.catch_warnings():
+            if is_mujoco(env_id):
+                _quiet_mujoco()
+                # the v4 tasks are chosen on purpose (the published curves use them): not worth a warning per env
+                warnings.filterwarnings("ignore", r".*The environment \S+-v4 is out of date", DeprecationWarning)
+            env = gym.make(env_id)
     except (gym.error.Error, ImportError) as e:  # e.g. missing extra dependency
         reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         if is_mujoco(env_id) and isinstance(e, gym.error.DependencyNotInstalled | ImportError):

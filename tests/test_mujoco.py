@@ -3,6 +3,8 @@ every task (a few hundred steps, tiny networks), the automatic support on tasks 
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 
 import qbins
@@ -51,3 +53,18 @@ def test_without_mujoco_a_mujoco_id_is_one_line(monkeypatch):
     monkeypatch.setattr(envs.gym, "make", missing)
     with pytest.raises(QbinsError, match=r'MuJoCo is not installed: pip install -e "\.\[mujoco\]"'):
         envs.make_env("Hopper-v4")
+
+
+def test_making_a_v4_task_is_quiet_and_other_mujoco_warnings_still_print(capfd):
+    import mujoco
+
+    from qbins import envs
+
+    with warnings.catch_warnings():
+        warnings.simplefilter(
+            "error"
+        )  # the CLI shows DeprecationWarnings: Gymnasium's "v4 is out of date" must not come
+        envs.make_env("HalfCheetah-v4", seed=0).close()
+    assert "settotalmass" not in capfd.readouterr().err  # Gymnasium's own model file, filtered
+    mujoco.get_mju_user_warning()("nan in qpos")  # any other MuJoCo warning is printed as MuJoCo prints it
+    assert "WARNING: nan in qpos" in capfd.readouterr().err
