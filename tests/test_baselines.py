@@ -97,10 +97,15 @@ def test_lower_bound_runs_for_every_agent(name, lower_bound):
     assert torch.isfinite(m["critic_loss"])
 
 
+# sac learns Pendulum in 10k steps (-134 to -163 over seeds 1-5 in docs/studies/critic-ablation); td3 needs
+# more there (-392 and -326 on two of those seeds) and ctd4 has no 10k-step evidence: both keep 20k
+LEARN_STEPS = {"sac": 10_000, "td3": 20_000, "ctd4": 20_000}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["sac", "td3", "ctd4"])
 def test_baseline_learns_pendulum(name):
-    run = qbins.train(name, "Pendulum-v1", seed=1, steps=20_000, test_episodes=20, eval_every=0)
+    run = qbins.train(name, "Pendulum-v1", seed=1, steps=LEARN_STEPS[name], test_episodes=20, eval_every=0)
     assert run.summary["eval_return_mean"] >= -300, run.summary
 
 
