@@ -369,9 +369,9 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
     cfg = Config.from_dict(values)
     check_used(spec, cfg, user)
     if cfg.env not in PRESETS:
-        from qbins.envs import make_env
+        from qbins.envs import check_usable
 
-        make_env(cfg.env).close()  # an unknown or unusable task fails here, before a warning about its preset
+        check_usable(cfg.env)  # an unknown or unusable task fails here, before a warning about its preset
         warn_guessed(cfg, user)
     return cfg
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib
 import sys
 import warnings
@@ -105,6 +106,13 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     if seed is not None:
         env.action_space.seed(seed)
     return env
+
+
+@functools.cache
+def check_usable(env_id: str) -> None:
+    """Raise QbinsError unless ``make_env`` can make ``env_id`` (found, Box actions, finite bounds); a
+    task is made once per process for this check, however often its configs are resolved."""
+    make_env(env_id).close()
 
 
 def dims(env: gym.Env) -> tuple[int, int]:
