@@ -2,10 +2,12 @@
 
 A refactor must keep behaviour bit for bit, so that committed studies stay reproducible and
 resumable. This script trains short Pendulum-v1 runs of ce, sac, td3 and ce_plus, eager and
-compiled, and a 2-agent x 2-seed study, once with each source tree (each in its own process, with
-``PYTHONPATH`` set to the tree), and compares every run's metrics.csv and the study's results.csv
-with the columns that are times (wall clock, episode times, steps per second, compile time), the
-machine's load and the code version left out: everything else must be equal, bit for bit.
+compiled, and a 2-agent x 2-seed study (one seed per process, then populations of two), once with
+each source tree (each in its own process, with ``PYTHONPATH`` set to the tree and ``python -P``, so
+that the tree's qbins is imported whatever the working directory; the child checks it), and
+compares every run's metrics.csv and the study's results.csv with the columns that are times (wall
+clock, episode times, steps per second, compile time), the machine's load and the code version left
+out: everything else must be equal, bit for bit.
 
 Usage (e.g. before and after a restructuring, the old tree as a git worktree):
     git worktree add /tmp/before <old-commit>
@@ -42,9 +44,18 @@ VOLATILE = {
 }
 
 
+IMPORT_FROM_TREE = (
+    "import os, sys, qbins; tree = os.path.realpath(os.environ['PYTHONPATH']); "
+    "here = os.path.realpath(qbins.__file__); "
+    "assert here.startswith(tree + os.sep), f'qbins imported from {here}, not from {tree}'; "
+)
+
+
 def _qbins(tree: Path, args: list[str]) -> None:
     env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
-    cmd = [sys.executable, "-c", "import sys; from qbins.cli import main; sys.exit(main())", *args]
+    # -P: the working directory is not put first on sys.path, so the tree's qbins is the one imported
+    # (not the one in the directory this script is started from); the child checks it
+    cmd = [sys.executable, "-P", "-c", IMPORT_FROM_TREE + "from qbins.cli import main; sys.exit(main())", *args]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(args[:1])} with {tree} failed:\n{done.stderr[-2000:]}")
@@ -57,9 +68,9 @@ def _train_args(agent: str, compiled: str, out: Path) -> list[str]:
     return args
 
 
-def _study_args(out: Path) -> list[str]:
+def _study_args(out: Path, population: int = 1) -> list[str]:
     args = ["study", "--envs", "Pendulum-v1", "--agents", "ce", "sac", "--seeds", "1-2", "--workers", "1"]
-    args += ["--out", str(out)]
+    args += ["--out", str(out), "--population", str(population)]
     for k, v in {**SETS, "steps": 800, "warmup_steps": 300, "compile": "false"}.items():
         args += ["--set", f"{k}={v}"]
     return args
@@ -70,6 +81,7 @@ def runs_of(tree: Path, out: Path) -> None:
         for compiled in ("false", "true"):
             _qbins(tree, _train_args(agent, compiled, out / f"{agent}-compile-{compiled}"))
     _qbins(tree, _study_args(out / "study"))
+    _qbins(tree, _study_args(out / "population", population=2))  # the vmapped update of 2 seeds
 
 
 def _metrics(path: Path) -> pd.DataFrame:

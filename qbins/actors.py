@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from qbins.nets import mlp
+from qbins.nets import mlp, run
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -21,7 +21,7 @@ class DeterministicActor(nn.Module):
         self.net = mlp(obs_dim, act_dim, hidden, layer_norm)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return torch.tanh(self.net(obs).float())
+        return torch.tanh(run(self.net, obs).float())
 
 
 class SquashedGaussianActor(nn.Module):
@@ -40,13 +40,21 @@ class SquashedGaussianActor(nn.Module):
 
     def forward(self, obs: Tensor) -> Tensor:
         """Deterministic action tanh(mu(s))."""
-        return torch.tanh(self.mu(self.trunk(obs)).float())
+        return torch.tanh(self.mu.forward(run(self.trunk, obs)).float())
+
+    def _gaussian(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """mu(s) and the clamped log sigma(s): (B, A) each."""
+        h = run(self.trunk, obs)
+        return self.mu.forward(h).float(), self.log_std.forward(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def explore(self, obs: Tensor) -> Tensor:
+        """An exploring action tanh(mu + sigma eps): ``sample``'s action, without its log-probability."""
+        mu, log_std = self._gaussian(obs)
+        return torch.tanh(mu + log_std.exp() * torch.randn_like(mu))
 
     def sample(self, obs: Tensor, eps: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Reparameterised sample u = mu + sigma eps and its log-probability: (B, A), (B,)."""
-        h = self.trunk(obs)
-        mu = self.mu(h).float()
-        log_std = self.log_std(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
+        mu, log_std = self._gaussian(obs)
         u = mu + log_std.exp() * (torch.randn_like(mu) if eps is None else eps)
         log_prob = (-0.5 * ((u - mu) / log_std.exp()).square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)

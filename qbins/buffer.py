@@ -45,18 +45,24 @@ class ReplayBuffer:
         self.ptr = 0
         self.size = 0
         self._episode_rewards: list[float] = []
+        # On the CPU each step writes through NumPy views of the same memory: one cheap store per
+        # field instead of a torch dispatch each (the same float32 rounding, so the same values).
+        self._views = tuple(getattr(self, k).numpy() for k in self._ADD) if self.device.type == "cpu" else None
 
     def __len__(self) -> int:
         return self.size
 
+    _ADD = ("obs", "act", "next_obs", "reward", "terminated", "return_to_go")
+
     def add(self, obs, act, reward: float, next_obs, terminated: bool) -> None:
         i = self.ptr
-        self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
-        self.act[i] = torch.as_tensor(act, dtype=torch.float32)
-        self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
-        self.reward[i] = float(reward)
-        self.terminated[i] = float(terminated)
-        self.return_to_go[i] = -float("inf")
+        values = (obs, act, next_obs, float(reward), float(terminated), -float("inf"))
+        if self._views is not None:
+            for view, v in zip(self._views, values):
+                view[i] = v
+        else:
+            for k, v in zip(self._ADD, values):
+                getattr(self, k)[i] = torch.as_tensor(v, dtype=torch.float32)
         self._episode_rewards.append(float(reward))
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
@@ -95,11 +101,5 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         idx = torch.randint(0, self.size, (batch_size,), generator=generator, device="cpu").to(self.device)
-        return Batch(
-            self.obs[idx],
-            self.act[idx],
-            self.reward[idx],
-            self.next_obs[idx],
-            self.terminated[idx],
-            self.return_to_go[idx],
-        )
+        pick = [torch.index_select(getattr(self, k), 0, idx) for k in Batch._fields]  # (B, ...) copies
+        return Batch(*pick)

@@ -67,26 +67,40 @@ def use_inductor_cache() -> Path:
     return path
 
 
-def decide_compile(compile: bool | str, device: str, updates: int) -> tuple[bool, str]:
-    """``compile`` resolved for a run making ``updates`` gradient updates: (use it, why). A run that
-    compiles uses the cache of earlier runs' compiled updates (``use_inductor_cache``)."""
-    use, why = _decide_compile(compile, device, updates)
+def decide_compile(
+    compile: bool | str, device: str, updates: int, costs: dict[str, float] | None = None
+) -> tuple[bool, str]:
+    """``compile`` resolved for a run making ``updates`` gradient updates: (use it, why).
+
+    ``auto`` decides from ``costs``, this machine's recorded seconds per learning step eager and
+    compiled and seconds of compiling for the run's setup (``qbins.compile_costs``), when both speeds
+    are known; otherwise it compiles from ``COMPILE_MIN_UPDATES`` updates. A run that compiles uses
+    the cache of earlier runs' compiled updates (``use_inductor_cache``)."""
+    use, why = _decide_compile(compile, device, updates, costs or {})
     if use:
         use_inductor_cache()
     return use, why
 
 
-def _decide_compile(compile: bool | str, device: str, updates: int) -> tuple[bool, str]:
+def _decide_compile(compile: bool | str, device: str, updates: int, costs: dict[str, float]) -> tuple[bool, str]:
+    from qbins.compile_costs import decide_from_costs
+
     if compile is True:
         return True, "compile=true"
     if compile is False:
         return False, "compile=false"
-    if updates < COMPILE_MIN_UPDATES:
-        return False, f"{updates} updates are too few to repay compiling (auto compiles from {COMPILE_MIN_UPDATES})"
+    measured = decide_from_costs(updates, costs)
+    if measured is None and updates < COMPILE_MIN_UPDATES:
+        return False, (
+            f"{updates} updates are too few to repay compiling (auto compiles from {COMPILE_MIN_UPDATES} "
+            "until this machine has run the setup both eager and compiled)"
+        )
+    if measured is not None and not measured[0]:
+        return measured
     problem = compiler_problem(device)
     if problem is not None:
         return False, problem
-    return True, f"compile=auto: {updates} updates repay compiling"
+    return measured or (True, f"compile=auto: {updates} updates repay compiling")
 
 
 def matmul_rate(dtype: torch.dtype = torch.float32, device: str = "cpu", n: int = 256, seconds: float = 0.1) -> float:

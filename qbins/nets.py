@@ -60,6 +60,18 @@ class EnsembleMLP(nn.Module):
         return x
 
 
+def run(module: nn.Module, x: Tensor) -> Tensor:
+    """``module(x)`` without ``nn.Module.__call__`` (so without hooks), into ``nn.Sequential``s.
+
+    The same operations, so the same numbers; on a CPU that call costs about as much as the
+    arithmetic of a batch-1 forward of a 256-unit MLP (the acting path at every env step)."""
+    if isinstance(module, nn.Sequential):
+        for m in module:
+            x = run(m, x)
+        return x
+    return module.forward(x)
+
+
 def mlp(in_features: int, out_features: int, hidden: Sequence[int], layer_norm: bool = False) -> nn.Sequential:
     """Plain MLP with ReLU hidden layers (Linear -> [LayerNorm] -> ReLU)."""
     sizes = [in_features, *hidden]

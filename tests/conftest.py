@@ -26,6 +26,8 @@ def tiny():
 def pytest_configure(config):
     # tests write only to temporary directories: compiled updates are cached there, not in ~/.cache/qbins
     os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(tempfile.gettempdir(), "torchinductor_qbins_tests"))
+    # compile=auto decides from the fixed rule in tests, not from what earlier tests measured
+    os.environ.setdefault("QBINS_COMPILE_COSTS", "")
     torch.set_num_threads(1)  # tests share 2 cores with each other and with background jobs
     warnings.filterwarnings("ignore", message=".*precision lowered.*")
 

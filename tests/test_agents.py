@@ -119,3 +119,36 @@ def test_same_seed_same_run(name, train_tiny):
 def test_ce_and_kl_train_identically(train_tiny):
     ce, kl = train_tiny("ce"), train_tiny("kl")
     assert torch.allclose(_params(ce.agent), _params(kl.agent), atol=1e-5)
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_hook_free_forward_is_the_module_call(layer_norm):
+    """``nets.run`` (the acting path) computes exactly what calling the module does."""
+    from qbins.actors import SquashedGaussianActor
+    from qbins.nets import mlp, run
+
+    torch.manual_seed(0)
+    x = torch.randn(5, 3)
+    net = mlp(3, 2, (16, 16), layer_norm)
+    assert torch.equal(run(net, x), net(x))
+    actor = SquashedGaussianActor(3, 2, (16, 16), layer_norm)
+    assert torch.equal(actor.forward(x), torch.tanh(actor.mu(actor.trunk(x))))
+
+
+def test_sac_explores_with_samples_action_and_draws():
+    """SAC's exploring action skips the log-probability: the same action from the same draws."""
+    sac = agent("sac")
+    obs = torch.randn(4, OBS)
+    torch.manual_seed(3)
+    explored = sac.explore(obs)
+    after = torch.randn(1)
+    torch.manual_seed(3)
+    sampled, _ = sac.actor.sample(obs)
+    assert torch.equal(explored, sampled) and torch.equal(after, torch.randn(1))
+
+
+def test_device_is_cached_and_follows_the_module():
+    ce = agent("ce")
+    assert ce.device == torch.device("cpu")
+    ce.to("meta")
+    assert ce.device == torch.device("meta")

@@ -40,3 +40,31 @@ def test_sample_shapes_and_seeded():
     b2 = buf.sample(8, torch.Generator().manual_seed(0))
     assert b1.obs.shape == (8, 2) and b1.act.shape == (8, 1) and b1.reward.shape == (8,)
     assert torch.equal(b1.reward, b2.reward)
+
+
+def test_cpu_writes_round_as_torch_does_and_samples_gather_the_same_rows():
+    """The CPU buffer stores through NumPy views: float64 inputs round to the float32 torch would
+    make, and a sample is exactly the rows its indices name."""
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(8, 3, 2, gamma=0.9)
+    rows = [(rng.normal(size=3), rng.normal(size=2), float(rng.normal()), rng.normal(size=3)) for _ in range(8)]
+    for obs, act, r, nxt in rows:
+        buf.add(obs, act, r, nxt, False)
+    for i, (obs, act, r, nxt) in enumerate(rows):
+        assert torch.equal(buf.obs[i], torch.as_tensor(obs, dtype=torch.float32))
+        assert torch.equal(buf.act[i], torch.as_tensor(act, dtype=torch.float32))
+        assert torch.equal(buf.next_obs[i], torch.as_tensor(nxt, dtype=torch.float32))
+        assert buf.reward[i] == torch.tensor(r, dtype=torch.float32)
+    batch = buf.sample(16, torch.Generator().manual_seed(1))
+    idx = torch.randint(0, 8, (16,), generator=torch.Generator().manual_seed(1))
+    for name, got in zip(batch._fields, batch):
+        assert torch.equal(got, getattr(buf, name)[idx]) and got.is_contiguous(), name
+
+
+def test_resumed_buffer_keeps_writing_through_its_views():
+    buf = ReplayBuffer(4, 2, 1, gamma=1.0)
+    fill(buf, [1.0, 2.0], terminated=False)
+    other = ReplayBuffer(4, 2, 1, gamma=1.0)
+    other.load_state_dict(buf.state_dict())
+    other.add(np.full(2, 7.0), np.ones(1), 5.0, np.full(2, 8.0), True)
+    assert other.obs[2].tolist() == [7.0, 7.0] and other.reward[:3].tolist() == [1.0, 2.0, 5.0]

@@ -38,6 +38,56 @@ def test_decide_compile_rules(monkeypatch):
     assert fastpath.decide_compile("auto", "cpu", 10 * n) == (False, "no C++ compiler")
 
 
+def test_auto_decides_from_recorded_costs_when_both_speeds_are_known(monkeypatch):
+    """U x (eager - compiled s/step) against the recorded compile seconds, by hand: 2,000 x 1.5 ms = 3 s."""
+    monkeypatch.setattr(fastpath, "compiler_problem", lambda device: None)
+    costs = {"eager_step_s": 0.004, "compiled_step_s": 0.0025, "compile_s": 2.0}
+    use, why = fastpath.decide_compile("auto", "cpu", 2_000, costs)
+    assert use and "2,000 updates x 1.50 ms saved per step = 3.0 s against 2.0 s compiling" in why
+    use, why = fastpath.decide_compile("auto", "cpu", 1_000, costs)  # 1.5 s saved < 2 s: eager, though long enough
+    assert not use and "1.5 s against 2.0 s" in why
+    slower = {**costs, "compiled_step_s": 0.005}  # compiling does not pay here at any length
+    assert not fastpath.decide_compile("auto", "cpu", 10**7, slower)[0]
+    half = {"eager_step_s": 0.004, "compile_s": 2.0}  # compiled speed unknown: the fixed rule
+    assert fastpath.decide_compile("auto", "cpu", 2_000, half)[0] is False
+    assert fastpath.decide_compile(False, "cpu", 10**7, costs) == (False, "compile=false")
+
+
+def test_runs_record_their_costs_and_a_later_auto_run_uses_them(tmp_path, monkeypatch):
+    from qbins import compile_costs, io
+
+    ledger = tmp_path / "costs.json"
+    monkeypatch.setenv("QBINS_COMPILE_COSTS", str(ledger))
+    monkeypatch.setattr(compile_costs, "MIN_LEARN_STEPS", 100)
+    run = qbins.train("ce", "Pendulum-v1", **{**TINY_RUN, "compile": False})
+    [(key, entry)] = io.read_json(ledger).items()
+    assert entry["eager_step_s"] == pytest.approx(1 / run.summary["learn_steps_per_s"])
+    assert "compiled_step_s" not in entry and entry["agent"] == "ce"
+    # a faster compiled speed and a cheap compile recorded for the same setup: auto now compiles
+    io.write_json(ledger, {key: {**entry, "compiled_step_s": entry["eager_step_s"] / 2, "compile_s": 1e-6}})
+    monkeypatch.setattr(fastpath, "compiler_problem", lambda device: None)
+    monkeypatch.setattr(fastpath, "use_inductor_cache", lambda: None)
+    monkeypatch.setattr("qbins.agents.deterministic.DeterministicAgent.enable_compile", lambda self: None)
+    again = qbins.train("ce", "Pendulum-v1", **{**TINY_RUN, "seed": 5})  # the seed is not part of the setup
+    assert again.summary["compiled"] is True and "this machine's earlier runs" in again.summary["compile_reason"]
+    other = qbins.train("ce", "Pendulum-v1", **{**TINY_RUN, "hidden": (8, 8)})  # another setup: the fixed rule
+    assert other.summary["compiled"] is False and "too few" in other.summary["compile_reason"]
+
+
+def test_recording_off_and_unreadable_records_are_harmless(tmp_path, monkeypatch):
+    from qbins import compile_costs
+
+    monkeypatch.setenv("QBINS_COMPILE_COSTS", "")
+    assert compile_costs.ledger_path() is None and compile_costs.known_costs("k") == {}
+    compile_costs.record("k", {"learn_steps_per_s": 100.0, "compiled": False}, 10**6)  # off: nothing written
+    bad = tmp_path / "costs.json"
+    bad.write_text("{not json")
+    monkeypatch.setenv("QBINS_COMPILE_COSTS", str(bad))
+    assert compile_costs.known_costs("k") == {}
+    compile_costs.record("k", {"learn_steps_per_s": 100.0, "compiled": False}, 10**6)
+    assert compile_costs.known_costs("k") == {"eager_step_s": 0.01}
+
+
 def test_compiler_problem_without_a_cxx(monkeypatch):
     import shutil
 

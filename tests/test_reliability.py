@@ -327,6 +327,7 @@ def test_paired_test_edge_cases_say_the_real_reason():
 # --- 11. exact resume of a killed run -------------------------------------------------------------
 TIMING = {"wall_time_s", "train_steps_per_s", "learn_steps_per_s", "train_time_per_episode_s", "compile_time_s"}
 TIMING |= {"load_avg", "runnable_avg", "load_samples"}  # the machine's load while the run ran, not the run
+TIMING |= {"qbins_version"}  # names the checkout's HEAD, which a commit beside the test can move between runs
 
 
 def _killed_and_resumed(tmp_path, agent, compile_):

@@ -235,3 +235,15 @@ def test_episode_stats_skip_warmup_episodes():
     assert s["train_time_per_episode_s"] == 2.0  # episode 1 made no update
     assert s["critic_loss_max_abs"] == 4.0
     assert np.isnan(s["actor_loss_volatility"])  # no actor loss logged
+
+
+def test_study_progress_line_gives_its_eta_as_runs_do(monkeypatch, capsys):
+    """The study's ETA reads like a run's (12m34s, 2h03m), not as a bare count of seconds."""
+    from qbins.study import display
+    from qbins.study.grid import RunSpec
+
+    clock = iter([0.0, 754.0 / 3])  # start; one of four runs finished after 251.3 s: 3 left, 754 s
+    monkeypatch.setattr(display.time, "perf_counter", lambda: next(clock))
+    d = display.Display(total=4, already=0, enabled=True)
+    d.update(RunSpec("Pendulum-v1", "ce", "ce", 1), "ok", [])
+    assert "study 1/4 done, 0 failed, ETA 12m34s; Pendulum-v1" in capsys.readouterr().err

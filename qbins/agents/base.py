@@ -40,11 +40,18 @@ class Agent(nn.Module):
         super().__init__()
         self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
         self.n_updates = 0
+        self._device: torch.device | None = None  # cached: ``act`` asks at every env step
         self.precision, self.precision_reason = cfg.precision, f"precision={cfg.precision}"  # set by build_agent
 
     @property
     def device(self) -> torch.device:
-        return next(self.parameters()).device
+        if self._device is None:
+            self._device = next(self.parameters()).device
+        return self._device
+
+    def _apply(self, fn, recurse=True):  # .to(), .cuda(), .cpu() ...: the device may change
+        self._device = None
+        return super()._apply(fn, recurse)
 
     def params_actor(self) -> int:
         return count_params(self.actor)
@@ -77,10 +84,12 @@ class Agent(nn.Module):
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action in [-1, 1]^A for one observation (or a batch)."""
-        x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        x = torch.from_numpy(np.asarray(obs, dtype=np.float32))
+        if self.device.type != "cpu":
+            x = x.to(self.device)
         single = x.dim() == 1
         x = x.reshape(1, -1) if single else x
-        a = self.actor(x) if deterministic else self.explore(x)
+        a = self.actor.forward(x) if deterministic else self.explore(x)  # no module hooks on the acting path
         a = a.cpu().numpy()
         return a[0] if single else a
 

@@ -67,7 +67,7 @@ class DeterministicAgent(Agent):
 
     @torch.no_grad()
     def explore(self, obs: Tensor) -> Tensor:
-        a = self.actor(obs)
+        a = self.actor.forward(obs)
         sigma = self.cfg.exploration_noise
         if self.cfg.exploration == "ou":  # Ornstein-Uhlenbeck, theta 0.15, dt 1e-2 (as RL Zoo)
             theta, dt = 0.15, 1e-2

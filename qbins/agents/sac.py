@@ -35,7 +35,7 @@ class SACAgent(Agent):
 
     @torch.no_grad()
     def explore(self, obs: Tensor) -> Tensor:
-        return self.actor.sample(obs)[0]
+        return self.actor.explore(obs)
 
     def alpha_loss(self, log_prob: Tensor) -> Tensor:
         return -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()

@@ -7,6 +7,7 @@ import time
 from collections.abc import Iterable
 
 from qbins.study.grid import RunSpec
+from qbins.training.recording import format_duration
 
 
 class Display:
@@ -33,7 +34,7 @@ class Display:
             self.bar.refresh()
         elif self.enabled and (finished is not None or self.done == self.started):
             new = self.done - self.started
-            eta = f"{(time.perf_counter() - self.t0) / new * (self.total - self.done):.0f}s" if new else "n/a"
+            eta = format_duration((time.perf_counter() - self.t0) / new * (self.total - self.done) if new else -1.0)
             last = f"; {finished.name}: {status}" if finished else ""
             print(
                 f"study {self.done}/{self.total} done, {self.failed} failed, ETA {eta}{last}; running: {names}",

@@ -43,7 +43,7 @@ def check_can_update(cfg: Config, bound: int) -> None:
 def check_finite_step(step: int, episode: int, obs, reward) -> None:
     if not math.isfinite(float(reward)):
         raise DivergedError(f"non-finite reward {reward} at step {step} (episode {episode}): the run is stopped")
-    if not np.all(np.isfinite(obs)):
+    if not np.isfinite(obs).all():  # the method: ~half np.all's cost, at every env step
         raise DivergedError(f"non-finite observation {np.asarray(obs).tolist()} at step {step} (episode {episode})")
 
 

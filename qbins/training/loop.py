@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from qbins import compile_costs
 from qbins.config import Config, check_device_available
 from qbins.errors import QbinsError
 from qbins.fastpath import ThreadShare, decide_compile
@@ -147,11 +148,15 @@ def train_population(
 def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
     members = [make_member(c, o, s, overwrite, resume) for c, o, s in zip(cfgs, outs, saved)]
     first, cfg = members[0], cfgs[0]
+    cost_key = compile_costs.cost_key(
+        cfg, first.agent.obs_dim, first.agent.act_dim, torch.get_num_threads(), len(members)
+    )
     if first.state.compiled is not None:  # resumed: as the run decided when it started
         compiled, compile_reason = first.state.compiled, first.state.compile_reason
     else:
+        costs = compile_costs.known_costs(cost_key) if cfg.compile == "auto" else {}
         compiled, compile_reason = decide_compile(
-            cfg.compile, cfg.device, first.bound - min(cfg.warmup_steps, first.bound)
+            cfg.compile, cfg.device, first.bound - min(cfg.warmup_steps, first.bound), costs
         )
     for m in members:
         m.state.compiled, m.state.compile_reason = compiled, compile_reason
@@ -187,6 +192,9 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
     with Signals() as signals:
         _loop(members, population, clock, extra, threads, bar, signals)
     bar.close()
+    if isinstance(first.result, dict):  # what this setup's steps cost, for later runs' compile=auto
+        learn_steps = first.state.step - min(cfg.warmup_steps, first.state.step)
+        compile_costs.record(cost_key, first.result, learn_steps)
     results = []
     for m in members:
         if population is not None:  # give the agent its own tensors again, as it was when it finished

@@ -55,12 +55,16 @@ class Member:
         return self.state.step < self.cfg.steps and not (self.cfg.episodes and self.state.episode >= self.cfg.episodes)
 
 
-@contextlib.contextmanager
+_SAME_STREAM = contextlib.nullcontext()
+
+
 def own_rng(m: Member):
-    """Draw from ``m``'s own torch stream (a no-op in a population of one)."""
-    if m.rng is None:
-        yield
-        return
+    """Draw from ``m``'s own torch stream (a no-op in a population of one: the global stream is its own)."""
+    return _SAME_STREAM if m.rng is None else _swapped_rng(m)
+
+
+@contextlib.contextmanager
+def _swapped_rng(m: Member):
     set_torch_rng(m.rng, m.cfg.device)
     try:
         yield

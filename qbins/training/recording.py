@@ -32,7 +32,7 @@ TEST_SEED_OFFSET = 1_000_000
 Q_SEED_OFFSET = 2_000_000
 
 
-def _duration(seconds: float) -> str:
+def format_duration(seconds: float) -> str:
     """12 -> '12s', 754 -> '12m34s', 7384 -> '2h03m'; 'n/a' when unknown."""
     if not np.isfinite(seconds) or seconds < 0:
         return "n/a"
@@ -90,7 +90,7 @@ class Progress:
             eta = (self.total - step) / rate if rate > 0 else float("nan")
             phase = " (warm-up)" if step <= self.warmup else f" (compiling took {took:.1f} s)" if took > 0 else ""
             print(
-                f"{self.label} step {step:,}/{self.total:,} {rate:.0f} steps/s{phase} ETA {_duration(eta)} "
+                f"{self.label} step {step:,}/{self.total:,} {rate:.0f} steps/s{phase} ETA {format_duration(eta)} "
                 f"{self._returns(last_return, last_eval)}",
                 file=sys.stderr,
                 flush=True,
