@@ -5,8 +5,8 @@ depends on (agent and every setting but the run's length, seed and bookkeeping; 
 action sizes; device, threads, population size; CPU model; torch and qbins versions), the seconds per
 learning step it ran at, eager or compiled, and for a compiled run the seconds its compilation took
 (with inductor's cache as it was: cold the first time, warm after). The record is a small JSON
-file beside the inductor cache (``compile_costs.json`` in ``qbins.fastpath.inductor_cache_dir()``'s
-parent, or ``$QBINS_COMPILE_COSTS``; an empty value turns recording and reading off).
+file, ``$XDG_CACHE_HOME/qbins/compile_costs.json`` (``~/.cache/qbins``, beside the inductor cache),
+or ``$QBINS_COMPILE_COSTS``; an empty value turns recording and reading off.
 
 ``compile=auto`` then compiles a run of U updates exactly when both speeds are known and
 U x (eager - compiled seconds per step) > the last compile's seconds; until then it uses the fixed
@@ -38,13 +38,17 @@ _NOT_COST = {
 }  # fmt: skip
 
 
+def cache_home() -> Path:
+    """qbins's cache directory: ``$XDG_CACHE_HOME/qbins`` (``~/.cache/qbins``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "qbins"
+
+
 def ledger_path() -> Path | None:
     """The record's file, or None when ``$QBINS_COMPILE_COSTS`` is set empty (off)."""
     if ENV_VAR in os.environ:
         return Path(os.environ[ENV_VAR]) if os.environ[ENV_VAR] else None
-    from qbins.fastpath import inductor_cache_dir
-
-    return inductor_cache_dir().parent / "compile_costs.json"
+    return cache_home() / "compile_costs.json"
 
 
 def cost_key(cfg, obs_dim: int, act_dim: int, threads: int, population: int) -> str:

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import torch
 
+from qbins.compile_costs import cache_home, decide_from_costs
+
 # Compiling the update costs ~1-2 s with a warm inductor cache and 10-30 s cold (measured on a
 # 2-core AMD EPYC, torch 2.13); per `ce` update of the default 2x256 networks it saves ~0.5 ms at
 # one thread and 2.2 ms at two there (161 -> 251 updates/s), 1.2 ms on an Intel Xeon with AMX.
@@ -52,8 +54,7 @@ def inductor_cache_dir() -> Path:
     the temporary directory, which a reboot empties: a cold compile costs 10-30 s, a warm one 1-2 s."""
     if os.environ.get("TORCHINDUCTOR_CACHE_DIR"):
         return Path(os.environ["TORCHINDUCTOR_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "qbins" / "inductor"
+    return cache_home() / "inductor"
 
 
 def use_inductor_cache() -> Path:
@@ -83,8 +84,6 @@ def decide_compile(
 
 
 def _decide_compile(compile: bool | str, device: str, updates: int, costs: dict[str, float]) -> tuple[bool, str]:
-    from qbins.compile_costs import decide_from_costs
-
     if compile is True:
         return True, "compile=true"
     if compile is False:
