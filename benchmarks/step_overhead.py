@@ -26,10 +26,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-CHILD = r"""
-import os
-tree, here = os.path.realpath(os.environ["PYTHONPATH"]), os.path.realpath(__import__("qbins").__file__)
-assert here.startswith(tree + os.sep), f"qbins imported from {here}, not from {tree}"
+from identity import IMPORT_FROM_TREE  # the same check that the child imported the tree's qbins
+
+CHILD = (
+    IMPORT_FROM_TREE
+    + r"""
 import json, sys, time
 import torch
 import qbins
@@ -64,6 +65,7 @@ outside = spent["loop"] - spent["finish"] - grad
 print(json.dumps({"outside_us": 1e6 * outside / n, "update_us": 1e6 * grad / updates,
                   "sample_us": 1e6 * spent["sample"] / updates}))
 """
+)
 
 
 def run(tree: Path, a: argparse.Namespace) -> dict[str, float]:

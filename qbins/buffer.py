@@ -47,21 +47,19 @@ class ReplayBuffer:
         self._episode_rewards: list[float] = []
         # On the CPU each step writes through NumPy views of the same memory: one cheap store per
         # field instead of a torch dispatch each (the same float32 rounding, so the same values).
-        self._views = tuple(getattr(self, k).numpy() for k in self._ADD) if self.device.type == "cpu" else None
+        self._views = tuple(getattr(self, k).numpy() for k in Batch._fields) if self.device.type == "cpu" else None
 
     def __len__(self) -> int:
         return self.size
 
-    _ADD = ("obs", "act", "next_obs", "reward", "terminated", "return_to_go")
-
     def add(self, obs, act, reward: float, next_obs, terminated: bool) -> None:
         i = self.ptr
-        values = (obs, act, next_obs, float(reward), float(terminated), -float("inf"))
+        values = (obs, act, float(reward), next_obs, float(terminated), -float("inf"))  # in Batch._fields order
         if self._views is not None:
             for view, v in zip(self._views, values):
                 view[i] = v
         else:
-            for k, v in zip(self._ADD, values):
+            for k, v in zip(Batch._fields, values):
                 getattr(self, k)[i] = torch.as_tensor(v, dtype=torch.float32)
         self._episode_rewards.append(float(reward))
         self.ptr = (i + 1) % self.capacity
@@ -78,8 +76,6 @@ class ReplayBuffer:
         idx = (torch.arange(rewards.size) + start) % self.capacity
         self.return_to_go[idx.to(self.device)] = g.to(self.device)
 
-    _FIELDS = ("obs", "next_obs", "act", "reward", "terminated", "return_to_go")
-
     def state_dict(self) -> dict:
         """The stored transitions (only the filled part) and the ring pointer, for resume checkpoints."""
         n = self.size
@@ -87,14 +83,14 @@ class ReplayBuffer:
             "ptr": self.ptr,
             "size": n,
             "episode_rewards": list(self._episode_rewards),
-            **{k: getattr(self, k)[:n].cpu().clone() for k in self._FIELDS},
+            **{k: getattr(self, k)[:n].cpu().clone() for k in Batch._fields},
         }
 
     def load_state_dict(self, state: dict) -> None:
         n = int(state["size"])
         if n > self.capacity:
             raise ValueError(f"buffer state holds {n} transitions, more than the capacity {self.capacity}")
-        for k in self._FIELDS:
+        for k in Batch._fields:
             getattr(self, k)[:n] = state[k].to(self.device)
         self.ptr, self.size = int(state["ptr"]), n
         self._episode_rewards = list(state["episode_rewards"])

@@ -88,18 +88,16 @@ def _decide_compile(compile: bool | str, device: str, updates: int, costs: dict[
         return True, "compile=true"
     if compile is False:
         return False, "compile=false"
-    measured = decide_from_costs(updates, costs)
-    if measured is None and updates < COMPILE_MIN_UPDATES:
-        return False, (
-            f"{updates} updates are too few to repay compiling (auto compiles from {COMPILE_MIN_UPDATES} "
-            "until this machine has run the setup both eager and compiled)"
-        )
-    if measured is not None and not measured[0]:
-        return measured
-    problem = compiler_problem(device)
-    if problem is not None:
-        return False, problem
-    return measured or (True, f"compile=auto: {updates} updates repay compiling")
+    decision = decide_from_costs(updates, costs)
+    if decision is None:  # this setup's costs not measured both ways yet: the fixed rule
+        if updates < COMPILE_MIN_UPDATES:
+            return False, (
+                f"{updates} updates are too few to repay compiling (auto compiles from {COMPILE_MIN_UPDATES} "
+                "until this machine has run the setup both eager and compiled)"
+            )
+        decision = True, f"compile=auto: {updates} updates repay compiling"
+    problem = compiler_problem(device) if decision[0] else None
+    return (False, problem) if problem is not None else decision
 
 
 def matmul_rate(dtype: torch.dtype = torch.float32, device: str = "cpu", n: int = 256, seconds: float = 0.1) -> float:

@@ -34,7 +34,8 @@ class Display:
             self.bar.refresh()
         elif self.enabled and (finished is not None or self.done == self.started):
             new = self.done - self.started
-            eta = format_duration((time.perf_counter() - self.t0) / new * (self.total - self.done) if new else -1.0)
+            left = (time.perf_counter() - self.t0) / new * (self.total - self.done) if new else float("nan")
+            eta = format_duration(left)
             last = f"; {finished.name}: {status}" if finished else ""
             print(
                 f"study {self.done}/{self.total} done, {self.failed} failed, ETA {eta}{last}; running: {names}",
