@@ -1,7 +1,8 @@
 """``qbins bench``: qbins agents and their peers (SB3, sbx) timed side by side, one machine, one run.
 
-Every contender trains Pendulum-v1 with 2x256 MLPs, batch 256, one update per env step after the
-same warm-up of random actions; "env steps/s" counts the steps after the warm-up (env stepping,
+Every contender trains each task asked for (Pendulum-v1 by default; any Gymnasium id, such as
+HalfCheetah-v4) with 2x256 MLPs, batch 256, one update per env step after the same warm-up of
+random actions; "env steps/s" counts the steps after the warm-up (env stepping,
 acting, storing and updating). "updates/s" times the update alone on a filled buffer. FLOPs per
 update are counted by ``torch.utils.flop_counter`` (forward and backward of every matmul); the
 roofline is the machine's measured matmul rate at 1024^3 in the variant's precision (fp32, or bf16 for +bf16).
@@ -27,40 +28,55 @@ from qbins.fastpath import matmul_rate, matmul_rates
 ENV = "Pendulum-v1"
 
 
-def _filled_agent(agent_name: str, batch: int, **overrides):
+def _env_dims(env: str) -> tuple[int, int]:
+    from qbins.envs import dims, make_env
+
+    e = make_env(env)
+    try:
+        return dims(e)
+    finally:
+        e.close()
+
+
+def _filled_agent(agent_name: str, batch: int, env: str = ENV, **overrides):
     import qbins
     from qbins.agents import build_agent
     from qbins.buffer import ReplayBuffer
 
-    cfg = qbins.make_config(agent_name, ENV, **{"batch_size": batch, **overrides})
-    agent = build_agent(cfg, 3, 1)
-    buf = ReplayBuffer(5000, 3, 1, cfg.gamma)
+    cfg = qbins.make_config(agent_name, env, **{"batch_size": batch, **overrides})
+    n_obs, n_act = _env_dims(cfg.env)
+    agent = build_agent(cfg, n_obs, n_act)
+    buf = ReplayBuffer(5000, n_obs, n_act, cfg.gamma)
     for _ in range(5000):
-        buf.add(np.random.randn(3), np.random.uniform(-1, 1, 1), -np.random.rand(), np.random.randn(3), False)
+        obs, next_obs = np.random.randn(n_obs), np.random.randn(n_obs)
+        buf.add(obs, np.random.uniform(-1, 1, n_act), -np.random.rand(), next_obs, False)
     return agent, buf
 
 
-def update_step(agent_name: str, batch: int = 256, population: int = 1, **overrides):
+def update_step(agent_name: str, batch: int = 256, population: int = 1, env: str = ENV, **overrides):
     """A function running one update on filled buffers: the agent's own (``population`` 1), or one
     vmapped update of ``population`` seeds (``PopulationUpdate``). Returns (step, seeds per call)."""
-    overrides.setdefault("compile", default_compile(agent_name, **overrides))
+    overrides.setdefault("compile", default_compile(agent_name, env=env, **overrides))
     g = torch.Generator().manual_seed(0)
     if population == 1:
-        agent, buf = _filled_agent(agent_name, batch, **overrides)
+        agent, buf = _filled_agent(agent_name, batch, env, **overrides)
         batch = agent.cfg.batch_size  # a variant may set its own
         return (lambda: agent.update(buf.sample(batch, g))), 1
     from qbins.agents.compiled import PopulationUpdate
 
     compile = overrides.pop("compile")
-    pairs = [_filled_agent(agent_name, batch, **overrides, compile=False, seed=s) for s in range(1, population + 1)]
+    seeds = range(1, population + 1)
+    pairs = [_filled_agent(agent_name, batch, env, **overrides, compile=False, seed=s) for s in seeds]
     pop = PopulationUpdate([a for a, _ in pairs], compile=compile)
     batch = pairs[0][0].cfg.batch_size
     return (lambda: pop([a.update_inputs(b.sample(batch, g)) for a, b in pairs])), population
 
 
-def update_rate(agent_name: str, updates: int, batch: int = 256, population: int = 1, **overrides) -> float:
+def update_rate(
+    agent_name: str, updates: int, batch: int = 256, population: int = 1, env: str = ENV, **overrides
+) -> float:
     """Updates per second on a filled buffer; for a population, seed-updates per second (S per call)."""
-    step, seeds = update_step(agent_name, batch, population, **overrides)
+    step, seeds = update_step(agent_name, batch, population, env, **overrides)
     for _ in range(20):
         step()
     t0 = time.perf_counter()
@@ -70,13 +86,13 @@ def update_rate(agent_name: str, updates: int, batch: int = 256, population: int
     return updates * seeds / (time.perf_counter() - t0)
 
 
-def update_flops(agent_name: str, batch: int = 256, **overrides) -> float:
+def update_flops(agent_name: str, batch: int = 256, env: str = ENV, **overrides) -> float:
     """FLOPs of one update (averaged over ``policy_delay`` updates), counted by torch."""
     from torch.utils.flop_counter import FlopCounterMode
 
     overrides.pop("compile", None)  # count the eager update's FLOPs (the compiled one does the same maths)
     overrides.pop("population", None)  # per seed: a population does S times one seed's maths
-    agent, buf = _filled_agent(agent_name, batch, **overrides)
+    agent, buf = _filled_agent(agent_name, batch, env, **overrides)
     batch = agent.cfg.batch_size  # a variant may set its own
     delay = agent.cfg.policy_delay
     with FlopCounterMode(display=False) as fc:
@@ -111,25 +127,25 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     return agent, out
 
 
-def default_compile(agent_name: str, **overrides) -> bool:
+def default_compile(agent_name: str, env: str = ENV, **overrides) -> bool:
     """What ``compile=auto`` chooses for a default-length run of this variant (the preset's steps):
     the bench's short segments would otherwise always resolve to eager."""
     import qbins
     from qbins.fastpath import decide_compile
 
-    cfg = qbins.make_config(agent_name, ENV, **{k: v for k, v in overrides.items() if k != "population"})
+    cfg = qbins.make_config(agent_name, env, **{k: v for k, v in overrides.items() if k != "population"})
     return decide_compile(cfg.compile, cfg.device, cfg.steps - cfg.warmup_steps)[0]
 
 
-def qbins_env_rate(agent_name: str, warmup: int, steps: int, population: int = 1, **overrides) -> float:
+def qbins_env_rate(agent_name: str, warmup: int, steps: int, population: int = 1, env: str = ENV, **overrides) -> float:
     """Env steps per second after the warm-up (compile time excluded, as the run reports it);
     for a population, the steps of all its seeds per second."""
     import qbins
 
-    overrides.setdefault("compile", default_compile(agent_name, **overrides))
+    overrides.setdefault("compile", default_compile(agent_name, env=env, **overrides))
     runs = qbins.train_population(
         agent_name,
-        ENV,
+        env,
         seeds=range(1, population + 1),
         steps=warmup + steps,
         warmup_steps=warmup,
@@ -154,7 +170,14 @@ def _peer_settings(warmup: int) -> dict[str, Any]:
     )
 
 
-def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
+def _peer_env(env: str) -> str:
+    """The Gymnasium id a peer makes itself (SB3 and sbx rescale actions on their own)."""
+    from qbins.envs import canonical_env_id
+
+    return canonical_env_id(env)
+
+
+def sb3_env_rate(algo: str, warmup: int, steps: int, env: str = ENV) -> float | None:
     try:
         import stable_baselines3 as sb3
         from stable_baselines3.common.callbacks import BaseCallback
@@ -169,18 +192,18 @@ def sb3_env_rate(algo: str, warmup: int, steps: int) -> float | None:
                 Clock.t_learn = time.perf_counter()
             return True
 
-    model = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo]("MlpPolicy", ENV, device="cpu", **_peer_settings(warmup))
+    model = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo]("MlpPolicy", _peer_env(env), device="cpu", **_peer_settings(warmup))
     model.learn(warmup + steps, callback=Clock())
     return steps / (time.perf_counter() - Clock.t_learn)
 
 
-def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
+def sbx_env_rate(algo: str, warmup: int, steps: int, env: str = ENV) -> float | None:
     """sbx (JAX): the first gradient steps are JIT-compiled outside the timed part."""
     try:
         import sbx
     except ImportError:
         return None
-    model = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]("MlpPolicy", ENV, **_peer_settings(warmup))
+    model = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]("MlpPolicy", _peer_env(env), **_peer_settings(warmup))
     model.learn(warmup + 50)
     t0 = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
@@ -191,7 +214,9 @@ def sbx_env_rate(algo: str, warmup: int, steps: int) -> float | None:
 DEFAULT_VARIANTS = ("ce", "ce+eager", "kl", "sac", "sac+eager", "td3", "ctd4", "ce+bf16")
 
 
-def _time_contender(name, fn, agent, repeats: int, updates: int, peak: float, peak_bf16: float) -> dict[str, Any]:
+def _time_contender(
+    name, fn, agent, repeats: int, updates: int, peak: float, peak_bf16: float, env: str = ENV
+) -> dict[str, Any]:
     """One bench row: the median env steps/s of ``repeats`` calls of ``fn`` (None: not installed), and
     for a qbins variant ``agent`` = (name, options) its update rate and share of the matmul peak."""
     rates = []
@@ -201,8 +226,9 @@ def _time_contender(name, fn, agent, repeats: int, updates: int, peak: float, pe
             break
         rates.append(r)
     if not rates:
-        return {"contender": name, "note": "not installed: skipped"}
+        return {"env": env, "contender": name, "note": "not installed: skipped"}
     row = {
+        "env": env,
         "contender": name,
         "env_steps_per_s": statistics.median(rates),
         "min": min(rates),
@@ -210,8 +236,8 @@ def _time_contender(name, fn, agent, repeats: int, updates: int, peak: float, pe
         "repeats": len(rates),
     }
     if agent is not None:
-        ups = [update_rate(agent[0], updates, **agent[1]) for _ in range(repeats)]
-        flops = update_flops(agent[0], **agent[1])
+        ups = [update_rate(agent[0], updates, env=env, **agent[1]) for _ in range(repeats)]
+        flops = update_flops(agent[0], env=env, **agent[1])
         top = peak_bf16 if agent[1].get("precision") == "bf16" else peak  # the variant's own precision
         row.update(
             updates_per_s=statistics.median(ups),
@@ -219,6 +245,17 @@ def _time_contender(name, fn, agent, repeats: int, updates: int, peak: float, pe
             roofline_pct=100 * flops * statistics.median(ups) / (top * 1e9),
         )
     return row
+
+
+def with_x_sb3_sac(table: pd.DataFrame) -> pd.DataFrame:
+    """Add ``x_sb3_sac``: each row's env steps/s over SB3 SAC's on the same env (left out where no
+    env has an SB3 SAC rate; NaN for an env without one)."""
+    if "env_steps_per_s" not in table:
+        return table
+    ref = table[table.contender == "SB3 SAC"].set_index("env")["env_steps_per_s"].dropna()
+    if len(ref):
+        table = table.assign(x_sb3_sac=table.env_steps_per_s / table.env.map(ref))
+    return table
 
 
 def run_bench(
@@ -230,10 +267,18 @@ def run_bench(
     threads: int = 0,
     out: str | Path | None = None,
     peers: bool = True,
+    envs=(ENV,),
 ) -> pd.DataFrame:
-    """Time every contender ``repeats`` times; returns (and writes) the table.
+    """Time every contender ``repeats`` times on each of ``envs``; returns (and writes) the table,
+    one row per (env, contender), ``x_sb3_sac`` relative to SB3 SAC on the same env.
 
     ``agents``: qbins variants, an agent name with optional ``+compile`` / ``+bf16`` flags."""
+    from qbins.envs import canonical_env_id, check_usable
+
+    envs = [canonical_env_id(e) for e in envs]
+    for e in envs:  # a bad id fails before anything is timed
+        check_usable(e)
+    variants = [(v, *parse_variant(v)) for v in agents]
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
@@ -242,24 +287,24 @@ def run_bench(
     mm = matmul_rates()
     print(f"machine: {cpu_model()}; matmul 256^3: fp32 {mm['fp32']:.1f} GFLOP/s, bf16 {mm['bf16']:.1f}", flush=True)
     rows: list[dict[str, Any]] = []
-    variants = [(v, *parse_variant(v)) for v in agents]
-    contenders = [
-        (f"qbins {v}", lambda a=a, o=o: qbins_env_rate(a, warmup, steps, **o), (a, o)) for v, a, o in variants
-    ]
-    if peers:
-        contenders += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
-        contenders += [(f"sbx {x}", lambda x=x: sbx_env_rate(x, warmup, steps), None) for x in ("SAC", "TD3")]
-    for name, fn, agent in contenders:
-        row = _time_contender(name, fn, agent, repeats, updates, peak, peak_bf16)
-        rows.append(row)
-        if "note" in row:
-            print(f"{name}: not installed, skipped", flush=True)
-        else:
-            print(json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
-    table = pd.DataFrame(rows)
-    ref = table.loc[table.contender == "SB3 SAC", "env_steps_per_s"]
-    if len(ref) and pd.notna(ref.iloc[0]):
-        table["x_sb3_sac"] = table.env_steps_per_s / ref.iloc[0]
+    for env in envs:
+        contenders = [
+            (f"qbins {v}", lambda a=a, o=o, e=env: qbins_env_rate(a, warmup, steps, env=e, **o), (a, o))
+            for v, a, o in variants
+        ]
+        if peers:
+            for x in ("SAC", "TD3"):
+                contenders.append((f"SB3 {x}", lambda x=x, e=env: sb3_env_rate(x, warmup, steps, e), None))
+            for x in ("SAC", "TD3"):
+                contenders.append((f"sbx {x}", lambda x=x, e=env: sbx_env_rate(x, warmup, steps, e), None))
+        for name, fn, agent in contenders:
+            row = _time_contender(name, fn, agent, repeats, updates, peak, peak_bf16, env)
+            rows.append(row)
+            if "note" in row:
+                print(f"{env} {name}: not installed, skipped", flush=True)
+            else:
+                print(json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+    table = with_x_sb3_sac(pd.DataFrame(rows))
     table.attrs = {
         "peak_gflops": peak,
         "peak_bf16_gflops": peak_bf16,
@@ -270,6 +315,7 @@ def run_bench(
         "steps": steps,
         "warmup": warmup,
         "repeats": repeats,
+        "envs": envs,
     }
     if out is not None:
         out = Path(out)
@@ -283,6 +329,7 @@ def to_markdown(table: pd.DataFrame, command: str) -> str:
     cols = [
         c
         for c in [
+            "env",
             "contender",
             "env_steps_per_s",
             "min",
@@ -305,7 +352,7 @@ def to_markdown(table: pd.DataFrame, command: str) -> str:
         "the roofline of +bf16 rows); at the networks' 256^3 shape fp32 "
         f"{meta.get('matmul256_fp32_gflops', float('nan')):.1f} and bf16 "
         f"{meta.get('matmul256_bf16_gflops', float('nan')):.1f} GFLOP/s. "
-        f"Pendulum-v1, 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
+        f"{', '.join(meta.get('envs', [ENV]))}; 2x256 MLPs, batch 256, {meta['warmup']} warm-up steps, "
         f"then {meta['steps']} timed steps; median of {meta['repeats']} repetitions (min, max).",
         "",
         "| " + " | ".join(cols) + " |",

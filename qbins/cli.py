@@ -210,6 +210,7 @@ def _bench(args: argparse.Namespace) -> int:
         threads=args.threads,
         out=args.out,
         peers=not args.no_peers,
+        envs=args.envs,
     )
     md = to_markdown(table, "qbins bench " + " ".join(sys.argv[2:]))
     print(md)
@@ -371,6 +372,9 @@ def _add_bench(sub) -> None:
         nargs="+",
         default=None,
         help="qbins variants: an agent with optional +compile / +bf16 (default: all, and compiled ce/sac)",
+    )
+    b.add_argument(
+        "--envs", nargs="+", default=["Pendulum-v1"], help="tasks to time every contender on (e.g. HalfCheetah-v4)"
     )
     b.add_argument("--steps", type=int, default=2000, help="timed env steps after the warm-up")
     b.add_argument("--warmup", type=int, default=1000)

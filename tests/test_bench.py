@@ -41,3 +41,40 @@ def test_bench_writes_table_with_matmul_rates_and_each_precisions_roofline(tmp_p
         assert abs(row.roofline_pct - expected) < 1e-9 * max(1.0, expected)
     md = to_markdown(table, "qbins bench --test")
     assert "bf16" in md and "Command: `qbins bench --test`" in md and meta["machine"] in md
+
+
+def test_x_sb3_sac_is_relative_to_sb3_sac_on_the_same_env():
+    import math
+
+    import pandas as pd
+
+    from qbins.bench import with_x_sb3_sac
+
+    table = pd.DataFrame(
+        {
+            "env": ["A", "A", "B", "B", "C"],
+            "contender": ["qbins ce", "SB3 SAC", "qbins ce", "SB3 SAC", "qbins ce"],
+            "env_steps_per_s": [300.0, 100.0, 90.0, 30.0, 50.0],
+        }
+    )
+    x = with_x_sb3_sac(table).x_sb3_sac.tolist()
+    assert x[:4] == [3.0, 1.0, 3.0, 1.0] and math.isnan(x[4])  # env C has no SB3 SAC row
+    no_peer = with_x_sb3_sac(table[table.contender != "SB3 SAC"])
+    assert "x_sb3_sac" not in no_peer
+
+
+def test_bench_times_each_env_with_its_own_sizes(tmp_path):
+    variant = "ce+eager+hidden=16,16+batch_size=16"
+    envs = ("Pendulum-v1", "MountainCarContinuous-v0")  # obs 3 / act 1 and obs 2 / act 1
+    table = run_bench(agents=(variant,), steps=40, warmup=40, repeats=1, updates=3, peers=False, envs=envs)
+    assert list(table.env) == list(envs) and (table.env_steps_per_s > 0).all() and (table.updates_per_s > 0).all()
+    assert "MountainCarContinuous-v0" in to_markdown(table, "qbins bench --test")
+
+
+def test_bench_rejects_an_unknown_env_before_timing():
+    import pytest
+
+    from qbins.errors import QbinsError
+
+    with pytest.raises(QbinsError, match="NoSuchEnv-v0"):
+        run_bench(agents=("ce",), steps=1, warmup=1, repeats=1, peers=False, envs=("NoSuchEnv-v0",))
