@@ -72,6 +72,12 @@ def _read(path: Path | None) -> dict[str, Any]:
     return data if isinstance(data, dict) else {}
 
 
+# setups whose compile seconds this process has recorded: a later compilation of the same setup in
+# the same process reuses the compiler's in-memory work (~0.01 s against 6-12 s in a new process with
+# a warm inductor cache, measured in one `qbins bench` process), which is not what a run pays
+_COMPILED_HERE: set[str] = set()
+
+
 def known_costs(key: str) -> dict[str, float]:
     """The recorded ``eager_step_s``, ``compiled_step_s`` and ``compile_s`` of ``key`` (those known)."""
     entry = _read(ledger_path()).get(key, {})
@@ -80,6 +86,8 @@ def known_costs(key: str) -> dict[str, float]:
 
 def record(key: str, summary: dict[str, Any], learn_steps: int) -> None:
     """Add a finished run's seconds per learning step (and its compile seconds) to the record.
+    A compiled run's compile seconds are recorded only for this process's first compiled run of the
+    setup (later ones reuse the compiler's in-memory work and would make compiling look free).
 
     Written atomically (read, update, replace); two runs finishing at once may lose one entry,
     never corrupt the file. Never raises: the record only informs later decisions."""
@@ -91,7 +99,10 @@ def record(key: str, summary: dict[str, Any], learn_steps: int) -> None:
         data = _read(path)
         entry = data.setdefault(key, {})
         if summary.get("compiled"):
-            entry.update(compiled_step_s=1.0 / rate, compile_s=float(summary.get("compile_time_s") or 0.0))
+            entry["compiled_step_s"] = 1.0 / rate
+            if key not in _COMPILED_HERE:  # only a process's first compilation of a setup is a real cost
+                entry["compile_s"] = float(summary.get("compile_time_s") or 0.0)
+                _COMPILED_HERE.add(key)
         else:
             entry["eager_step_s"] = 1.0 / rate
         entry["agent"], entry["env"] = summary.get("agent"), summary.get("env")  # for a reader, not the key

@@ -128,3 +128,23 @@ def test_bf16_falls_back_to_fp32_where_it_is_slower(monkeypatch):
 def test_matmul_rates_are_positive():
     rates = fastpath.matmul_rates("cpu", n=64, seconds=0.01)
     assert rates["fp32"] > 0 and rates["bf16"] > 0
+
+
+def test_only_a_process_first_compile_of_a_setup_is_recorded_as_its_cost(tmp_path, monkeypatch):
+    """A second compiled run of one setup in one process reuses the compiler's in-memory work (its
+    compile_time_s ~0.01 s): recording that would make the next process compile a run too short to
+    repay the seconds it really pays."""
+    from qbins import compile_costs
+
+    monkeypatch.setenv("QBINS_COMPILE_COSTS", str(tmp_path / "costs.json"))
+    monkeypatch.setattr(compile_costs, "_COMPILED_HERE", set())
+    first = {"learn_steps_per_s": 50.0, "compiled": True, "compile_time_s": 8.0}
+    again = {"learn_steps_per_s": 100.0, "compiled": True, "compile_time_s": 0.01}
+    compile_costs.record("k", first, 10**6)
+    compile_costs.record("k", again, 10**6)
+    assert compile_costs.known_costs("k") == {"compiled_step_s": 0.01, "compile_s": 8.0}  # speed: the latest
+    compile_costs.record("other", again, 10**6)  # another setup's first compile in this process is recorded
+    assert compile_costs.known_costs("other")["compile_s"] == 0.01
+    monkeypatch.setattr(compile_costs, "_COMPILED_HERE", set())  # a new process: its compile counts again
+    compile_costs.record("k", {**first, "compile_time_s": 11.0}, 10**6)
+    assert compile_costs.known_costs("k")["compile_s"] == 11.0
