@@ -10,6 +10,7 @@ roofline is the machine's measured matmul rate at 1024^3 in the variant's precis
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import statistics
@@ -28,7 +29,9 @@ from qbins.fastpath import matmul_rate, matmul_rates
 ENV = "Pendulum-v1"
 
 
+@functools.cache
 def _env_dims(env: str) -> tuple[int, int]:
+    """(observation size, action size) of ``env``, made once per process."""
     from qbins.envs import dims, make_env
 
     e = make_env(env)
@@ -170,13 +173,6 @@ def _peer_settings(warmup: int) -> dict[str, Any]:
     )
 
 
-def _peer_env(env: str) -> str:
-    """The Gymnasium id a peer makes itself (SB3 and sbx rescale actions on their own)."""
-    from qbins.envs import canonical_env_id
-
-    return canonical_env_id(env)
-
-
 def sb3_env_rate(algo: str, warmup: int, steps: int, env: str = ENV) -> float | None:
     try:
         import stable_baselines3 as sb3
@@ -192,7 +188,11 @@ def sb3_env_rate(algo: str, warmup: int, steps: int, env: str = ENV) -> float | 
                 Clock.t_learn = time.perf_counter()
             return True
 
-    model = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo]("MlpPolicy", _peer_env(env), device="cpu", **_peer_settings(warmup))
+    from qbins.envs import canonical_env_id  # peers make the Gymnasium id themselves (and rescale actions)
+
+    model = {"SAC": sb3.SAC, "TD3": sb3.TD3}[algo](
+        "MlpPolicy", canonical_env_id(env), device="cpu", **_peer_settings(warmup)
+    )
     model.learn(warmup + steps, callback=Clock())
     return steps / (time.perf_counter() - Clock.t_learn)
 
@@ -203,7 +203,9 @@ def sbx_env_rate(algo: str, warmup: int, steps: int, env: str = ENV) -> float | 
         import sbx
     except ImportError:
         return None
-    model = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]("MlpPolicy", _peer_env(env), **_peer_settings(warmup))
+    from qbins.envs import canonical_env_id
+
+    model = {"SAC": sbx.SAC, "TD3": sbx.TD3}[algo]("MlpPolicy", canonical_env_id(env), **_peer_settings(warmup))
     model.learn(warmup + 50)
     t0 = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
@@ -258,6 +260,17 @@ def with_x_sb3_sac(table: pd.DataFrame) -> pd.DataFrame:
     return table
 
 
+def _contenders(env: str, variants, warmup: int, steps: int, peers: bool) -> list[tuple]:
+    """(name, env-rate function, (agent, options) or None for a peer) for every contender on ``env``."""
+    out = [
+        (f"qbins {v}", lambda a=a, o=o: qbins_env_rate(a, warmup, steps, env=env, **o), (a, o)) for v, a, o in variants
+    ]
+    if peers:
+        out += [(f"SB3 {x}", lambda x=x: sb3_env_rate(x, warmup, steps, env), None) for x in ("SAC", "TD3")]
+        out += [(f"sbx {x}", lambda x=x: sbx_env_rate(x, warmup, steps, env), None) for x in ("SAC", "TD3")]
+    return out
+
+
 def run_bench(
     agents=DEFAULT_VARIANTS,
     steps: int = 2000,
@@ -288,16 +301,7 @@ def run_bench(
     print(f"machine: {cpu_model()}; matmul 256^3: fp32 {mm['fp32']:.1f} GFLOP/s, bf16 {mm['bf16']:.1f}", flush=True)
     rows: list[dict[str, Any]] = []
     for env in envs:
-        contenders = [
-            (f"qbins {v}", lambda a=a, o=o, e=env: qbins_env_rate(a, warmup, steps, env=e, **o), (a, o))
-            for v, a, o in variants
-        ]
-        if peers:
-            for x in ("SAC", "TD3"):
-                contenders.append((f"SB3 {x}", lambda x=x, e=env: sb3_env_rate(x, warmup, steps, e), None))
-            for x in ("SAC", "TD3"):
-                contenders.append((f"sbx {x}", lambda x=x, e=env: sbx_env_rate(x, warmup, steps, e), None))
-        for name, fn, agent in contenders:
+        for name, fn, agent in _contenders(env, variants, warmup, steps, peers):
             row = _time_contender(name, fn, agent, repeats, updates, peak, peak_bf16, env)
             rows.append(row)
             if "note" in row:
