@@ -91,6 +91,9 @@ def record(key: str, summary: dict[str, Any], learn_steps: int) -> None:
 
     Written atomically (read, update, replace); two runs finishing at once may lose one entry,
     never corrupt the file. Never raises: the record only informs later decisions."""
+    first_compile = bool(summary.get("compiled")) and key not in _COMPILED_HERE
+    if summary.get("compiled"):  # recorded or not (too short, recording off): later ones reuse its work
+        _COMPILED_HERE.add(key)
     path = ledger_path()
     rate = summary.get("learn_steps_per_s")
     if path is None or learn_steps < MIN_LEARN_STEPS or not rate or not math.isfinite(rate):
@@ -100,9 +103,8 @@ def record(key: str, summary: dict[str, Any], learn_steps: int) -> None:
         entry = data.setdefault(key, {})
         if summary.get("compiled"):
             entry["compiled_step_s"] = 1.0 / rate
-            if key not in _COMPILED_HERE:  # only a process's first compilation of a setup is a real cost
+            if first_compile:  # only a process's first compilation of a setup is a real cost
                 entry["compile_s"] = float(summary.get("compile_time_s") or 0.0)
-                _COMPILED_HERE.add(key)
         else:
             entry["eager_step_s"] = 1.0 / rate
         entry["agent"], entry["env"] = summary.get("agent"), summary.get("env")  # for a reader, not the key

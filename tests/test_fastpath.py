@@ -148,3 +148,7 @@ def test_only_a_process_first_compile_of_a_setup_is_recorded_as_its_cost(tmp_pat
     monkeypatch.setattr(compile_costs, "_COMPILED_HERE", set())  # a new process: its compile counts again
     compile_costs.record("k", {**first, "compile_time_s": 11.0}, 10**6)
     assert compile_costs.known_costs("k")["compile_s"] == 11.0
+    # a first compiled run too short to record still makes the next one a reuse
+    compile_costs.record("short", {**first, "compile_time_s": 9.0}, compile_costs.MIN_LEARN_STEPS - 1)
+    compile_costs.record("short", again, 10**6)
+    assert compile_costs.known_costs("short") == {"compiled_step_s": 0.01}
