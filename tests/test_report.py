@@ -1,6 +1,8 @@
 """Report: statistics against SciPy, claims on a fabricated study, figures, smoke report."""
 
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -211,6 +213,18 @@ def test_a_regenerated_report_is_the_same_files(tmp_path):
         assert (tmp_path / "r1" / "figures" / f).read_bytes() == (tmp_path / "r2" / "figures" / f).read_bytes(), f
     html = [(tmp_path / r / "report.html").read_text().replace(str(tmp_path / r), "OUT") for r in ("r1", "r2")]
     assert html[0] == html[1]  # the same but for the report command's --out, which it names
+
+
+def test_the_markdown_copy_links_figures_that_exist_from_its_own_folder(tmp_path):
+    """`--markdown docs/page.md` beside `--out docs/page/`: every image link of the copy resolves from
+    the copy's folder (a page in another folder links up and across)."""
+    fabricate(tmp_path / "s", ["ce", "sac"])
+    for copy in (tmp_path / "docs" / "page.md", tmp_path / "other" / "deep" / "page.md"):
+        make_report(tmp_path / "s", tmp_path / "docs" / "page", markdown_copy=copy)
+        links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", copy.read_text())
+        assert links, copy
+        for link in links:
+            assert not Path(link).is_absolute() and (copy.parent / link).is_file(), link
 
 
 def test_report_on_real_study_runs(tmp_path):

@@ -21,6 +21,7 @@ from qbins.analysis import claims as claims_mod
 from qbins.analysis import timing
 from qbins.analysis.figures import colours, task_figures
 from qbins.analysis.load import Study, load_study
+from qbins.analysis.published import figure_link
 from qbins.analysis.render import Block, to_html, to_markdown  # noqa: F401  (re-exported)
 from qbins.analysis.tables import (  # noqa: F401  (re-exported: the report's tables)
     BASELINES,
@@ -326,7 +327,7 @@ def _write(blocks: list[Block], out: Path, figdir: Path, title: str, markdown_co
     if markdown_copy is not None:
         copy = Path(markdown_copy)
         copy.parent.mkdir(parents=True, exist_ok=True)
-        copy.write_text(md.replace("](figures/", f"]({os.path.relpath(figdir, copy.parent)}/"))
+        copy.write_text(md.replace("](figures/", f"]({figure_link(figdir, copy)}/"))
     (out / "report.html").write_text(to_html(blocks, title))
     return out / "report.md"
 
