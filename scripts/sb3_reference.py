@@ -30,9 +30,11 @@ from qbins import io
 from qbins.envs import make_env
 from qbins.errors import QbinsError
 from qbins.evaluation import run_episodes
-from qbins.study.grid import parse_seeds
+from qbins.study.grid import PRESETS, parse_seeds
 from qbins.training.episodes import EVAL_SEED_OFFSET
 from qbins.training.recording import TEST_SEED_OFFSET
+
+MUJOCO = PRESETS["mujoco"]["sets"]  # the protocol qbins's MuJoCo runs are scored by
 
 
 class _Policy:
@@ -45,8 +47,17 @@ class _Policy:
         return self.model.predict(obs, deterministic=deterministic)[0]
 
 
-def settings(env: str, steps: int, eval_every: int) -> dict:
-    cfg = qbins.make_config("sac", env, steps=steps, eval_every=eval_every)
+def settings(env: str, steps: int, eval_every: int, test_episodes: int = MUJOCO["test_episodes"]) -> dict:
+    """The task preset's settings under the ``mujoco`` study's protocol (10 evaluation episodes, a
+    ``test_episodes`` test whose episodes are seeded as qbins's own test)."""
+    cfg = qbins.make_config(
+        "sac",
+        env,
+        steps=steps,
+        eval_every=eval_every,
+        eval_episodes=MUJOCO["eval_episodes"],
+        test_episodes=test_episodes,
+    )
     return dict(
         env=cfg.env, steps=cfg.steps, warmup_steps=cfg.warmup_steps, eval_every=cfg.eval_every,
         eval_episodes=cfg.eval_episodes, test_episodes=cfg.test_episodes, hidden=list(cfg.hidden),
@@ -97,12 +108,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", default="1", help="e.g. 1-3 or 1,4")
     p.add_argument("--steps", type=int, default=100_000)
     p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument(
+        "--test-episodes", type=int, default=MUJOCO["test_episodes"],
+        help="episodes of the final test (default: the mujoco study's); the first N of a longer test are qbins's N",
+    )  # fmt: skip
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", default="docs/studies/sb3-reference")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     try:
-        s, seeds = settings(a.env, a.steps, a.eval_every), parse_seeds(a.seeds)
+        s, seeds = settings(a.env, a.steps, a.eval_every, a.test_episodes), parse_seeds(a.seeds)
     except QbinsError as e:
         print(f"sb3_reference: error: {e}", file=sys.stderr)
         return 2

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -10,6 +12,7 @@ import pytest
 
 from qbins.analysis import published
 from qbins.errors import QbinsError
+from qbins.study import expand
 
 
 def test_the_committed_reference_table_has_its_provenance():
@@ -165,3 +168,19 @@ def test_the_performance_profile_legend_names_each_agents_line():
     assert [h.get_color() for h in legend.legend_handles] == [colour[k] for k in mats]
     assert len(set(colour[k] for k in mats)) == 3
     plt.close(fig)
+
+
+def test_the_sb3_reference_trains_and_tests_as_the_mujoco_study_does():
+    """scripts/sb3_reference.py's settings are the `mujoco` study's sac run's (its preset, 10 evaluation
+    episodes, a 10-episode test), so the outside SAC is scored like qbins's `sac`."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / "sb3_reference.py"
+    spec = importlib.util.spec_from_file_location("sb3_reference", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    s = script.settings("HalfCheetah-v4", 100_000, 10_000)
+    (run,) = expand(preset="mujoco", envs=["HalfCheetah-v4"], agents=["sac"], seeds=[1])
+    cfg = run.config()
+    assert (s["eval_episodes"], s["test_episodes"]) == (cfg.eval_episodes, cfg.test_episodes) == (10, 10)
+    for key in ("steps", "warmup_steps", "eval_every", "batch_size", "gamma", "tau", "actor_lr"):
+        assert s[key] == getattr(cfg, key), key
+    assert (s["lr"], s["hidden"]) == (cfg.critic_lr, list(cfg.hidden))
