@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from qbins.analysis import published
+from qbins.analysis.aggregate import runs_text
 from qbins.errors import QbinsError
 from qbins.study import expand
 
@@ -97,7 +98,19 @@ def test_score_matrices_keep_the_agents_of_every_task_at_the_seeds_all_share():
     mats, tasks, runs = score_matrices(scores)
     assert tasks == ["A", "B"] and runs == 2 and set(mats) == {"ce", "sac"}
     assert mats["ce"].tolist() == [[1.0, 11.0], [2.0, 12.0]]  # (runs, tasks), lowest seeds first
-    assert mats["sac"].tolist() == [[-1.0, -11.0], [-2.0, -12.0]]
+    assert mats["sac"].tolist() == [[-1.0, -11.0], [-2.0, -12.0], [-3.0, -13.0]]  # its own 3 seeds
+    assert runs_text(mats) == "seeds per task: ce 2, sac 3"
+    assert runs_text({"ce": mats["ce"], "x": mats["ce"]}) == "2 seeds per task"
+
+
+def test_probability_of_improvement_between_agents_with_different_seed_counts():
+    """P(X > Y) per task = the share of (x, y) pairs with x > y, ties half; averaged over tasks.
+    Task 1: x 3, 4, 5 against y 1, 4: (1 + 0 + 1 + 0.5 + 1 + 1) / 6 = 0.75; task 2: x 0, 0, 0
+    against y 1, 2: 0. Mean 0.375."""
+    x = np.array([[3.0, 0.0], [4.0, 0.0], [5.0, 0.0]])  # (3 runs, 2 tasks)
+    y = np.array([[1.0, 1.0], [4.0, 2.0]])  # (2 runs, 2 tasks)
+    p, lo, hi = published.probability_of_improvement(x, y, reps=200)
+    assert p == pytest.approx(0.375) and 0.0 <= lo <= p <= hi <= 1.0
 
 
 def test_paper_task_scores_put_random_play_at_0_and_the_best_agent_at_1(tmp_path):

@@ -3,7 +3,7 @@ precipice"): per-task normalised scores, IQM and optimality gap with stratified 
 the probability of improvement, and performance profiles (score distributions) as a figure.
 
 rliable does the statistics; qbins only arranges the scores as rliable wants them: one
-``(runs, tasks)`` matrix per algorithm, every task with the same number of runs.
+``(runs, tasks)`` matrix per algorithm, every task of it with the same number of runs.
 """
 
 from __future__ import annotations
@@ -48,25 +48,34 @@ def normalise(scores: pd.DataFrame, random: dict[str, float], reference: dict[st
 
 def score_matrices(scores: pd.DataFrame) -> tuple[dict[str, np.ndarray], list[str], int]:
     """``{label: (runs, tasks)}`` from long scores (task, label, seed, value) for the labels that ran
-    every task, each task cut to the seeds every such label has there (the lowest seed numbers), as
-    rliable's stratified bootstrap needs; also the tasks and the runs per task."""
+    every task; each label keeps, on every task, as many seeds as it has on its task with the fewest
+    (the lowest seed numbers), as rliable's stratified bootstrap needs within one matrix. Labels may
+    differ in runs (rliable bootstraps each matrix, and each side of a probability of improvement, on
+    its own). Also the tasks and the fewest runs of any label."""
     tasks = sorted(set(scores.task))
     labels = [lab for lab in dict.fromkeys(scores.label) if scores[scores.label == lab].task.nunique() == len(tasks)]
     if not labels:
         return {}, tasks, 0
-    per = scores[scores.label.isin(labels)].groupby(["label", "task"]).seed.nunique()
-    runs = int(per.min())
+    per = scores[scores.label.isin(labels)].groupby(["label", "task"]).seed.nunique().groupby("label").min()
     mats = {
         lab: np.stack(
             [
-                scores[(scores.label == lab) & (scores.task == t)].sort_values("seed").value.to_numpy()[:runs]
+                scores[(scores.label == lab) & (scores.task == t)].sort_values("seed").value.to_numpy()[: per[lab]]
                 for t in tasks
             ],
             axis=1,
         )
         for lab in labels
     }  # (runs, tasks)
-    return mats, tasks, runs
+    return mats, tasks, int(per.min())
+
+
+def runs_text(mats: dict[str, np.ndarray]) -> str:
+    """How many seeds per task the matrices hold: "5 seeds per task", or per agent where they differ."""
+    runs = {lab: m.shape[0] for lab, m in mats.items()}
+    if len(set(runs.values())) == 1:
+        return f"{next(iter(runs.values()))} seeds per task"
+    return "seeds per task: " + ", ".join(f"{lab} {n}" for lab, n in runs.items())
 
 
 def aggregates(normalised: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> pd.DataFrame:

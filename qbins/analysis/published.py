@@ -20,6 +20,7 @@ from qbins.analysis.aggregate import (  # noqa: F401 (normalise, aggregates: als
     normalise,
     performance_profile,
     probability_of_improvement,
+    runs_text,
     score_matrices,
 )
 from qbins.errors import QbinsError
@@ -127,7 +128,7 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
         + ", ".join(f"{t} {v:,.1f}" for t, v in random.items() if t in tasks)
         + f" ({meta['random']['protocol']}); published SAC at 1M = "
         + ", ".join(f"{t} {v:,.0f}" for t, v in reference.items() if t in tasks)
-        + f". Tasks: {', '.join(tasks)}; {seeds} seeds per task.",
+        + f". Tasks: {', '.join(tasks)}; {runs_text(mats)}.",
         "",
         *aggregate_table(agg),
     ]

@@ -238,8 +238,9 @@ def _aggregate_blocks(study: Study, figdir: Path) -> list[Block]:
     probs = [(a, b, *aggregate.probability_of_improvement(mats[a], mats[b])) for a, b in pairs]
     path = aggregate.performance_profile(mats, figdir / "aggregate_performance_profile.png", title="all tasks")
     text = (
-        f"{rule}. Tasks: {', '.join(tasks)}; the first {runs} seeds per task of each agent with at least "
-        f"{AGGREGATE_MIN_SEEDS} on every task (rliable's stratified bootstrap needs as many runs per task), "
+        f"{rule}. Tasks: {', '.join(tasks)}; the agents with at least {AGGREGATE_MIN_SEEDS} seeds on every "
+        f"task, each with as many seeds on every task as on its task with the fewest (the lowest seed "
+        f"numbers; rliable's stratified bootstrap needs as many runs per task): {aggregate.runs_text(mats)}, "
         "2,000 bootstrap replications. "
         + " ".join(f"P({a} > {b}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f})." for a, b, p, lo, hi in probs)
     )
