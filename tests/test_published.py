@@ -88,7 +88,7 @@ def test_normalise_maps_random_to_0_and_the_reference_to_1():
         published.normalise(s, {}, {"Hopper": 1.0})
 
 
-def test_score_matrices_keep_the_agents_of_every_task_at_the_seeds_all_share():
+def test_score_matrices_keep_each_agent_that_ran_every_task_at_its_own_seeds():
     from qbins.analysis.aggregate import score_matrices
 
     rows = [("A", "ce", s, float(s)) for s in (1, 2, 3)] + [("B", "ce", s, 10.0 + s) for s in (1, 2)]

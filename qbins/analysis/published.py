@@ -8,7 +8,6 @@ curve set) are built by ``scripts/published_anchors.py`` from the SimbaV2 and TD
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ from qbins.analysis.aggregate import (  # noqa: F401 (normalise, aggregates: als
     runs_text,
     score_matrices,
 )
+from qbins.analysis.render import figure_link  # noqa: F401 (also read from here)
 from qbins.errors import QbinsError
 
 PROVENANCE_FIELDS = ("source", "algorithm", "repository", "path", "commit", "seeds", "protocol")
@@ -105,14 +105,6 @@ def _ours(study_dir: Path) -> pd.DataFrame:
 def _fmt(row) -> str:
     ci = f"[{row.ci_lo:,.0f}, {row.ci_hi:,.0f}]" if np.isfinite(row.ci_lo) else "-"
     return f"| {row.task} | {row.algorithm} | {row.step:,} | {row.mean:,.0f} | {row.iqm:,.0f} | {ci} | {row.seeds} |"
-
-
-def figure_link(figure: str | Path, markdown: str | Path | None) -> str:
-    """How a Markdown page written to ``markdown`` links the image ``figure``: relative to the page's
-    folder (so it resolves wherever the page is read); by the file name alone when there is no page."""
-    if markdown is None:
-        return Path(figure).name
-    return Path(os.path.relpath(Path(figure).resolve(), Path(markdown).resolve().parent)).as_posix()
 
 
 def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float], figure, markdown=None) -> list[str]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import html
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,14 @@ def _fmt(v: Any) -> str:
 def _cell(v: Any) -> str:
     """A Markdown table cell: a '|' in the text (e.g. "max |loss|") would end the cell, so it is escaped."""
     return _fmt(v).replace("|", "\\|").replace("\n", " ")
+
+
+def figure_link(figure: str | Path, markdown: str | Path | None) -> str:
+    """How a Markdown page written to ``markdown`` links the image ``figure``: relative to the page's
+    folder (so it resolves wherever the page is read); by the file name alone when there is no page."""
+    if markdown is None:
+        return Path(figure).name
+    return Path(os.path.relpath(Path(figure).resolve(), Path(markdown).resolve().parent)).as_posix()
 
 
 def to_markdown(blocks: list[Block], base: Path) -> str:

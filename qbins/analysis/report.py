@@ -21,8 +21,7 @@ from qbins.analysis import claims as claims_mod
 from qbins.analysis import timing
 from qbins.analysis.figures import colours, task_figures
 from qbins.analysis.load import Study, load_study
-from qbins.analysis.published import figure_link
-from qbins.analysis.render import Block, to_html, to_markdown  # noqa: F401  (re-exported)
+from qbins.analysis.render import Block, figure_link, to_html, to_markdown  # noqa: F401  (re-exported)
 from qbins.analysis.tables import (  # noqa: F401  (re-exported: the report's tables)
     BASELINES,
     CLASSIFIERS,
