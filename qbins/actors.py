@@ -40,17 +40,18 @@ class SquashedGaussianActor(nn.Module):
 
     def forward(self, obs: Tensor) -> Tensor:
         """Deterministic action tanh(mu(s))."""
-        return torch.tanh(self.mu.forward(run(self.trunk, obs)).float())
+        return torch.tanh(run(self.mu, run(self.trunk, obs)).float())
 
     def _gaussian(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """mu(s) and the clamped log sigma(s): (B, A) each."""
         h = run(self.trunk, obs)
-        return self.mu.forward(h).float(), self.log_std.forward(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return run(self.mu, h).float(), run(self.log_std, h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def explore(self, obs: Tensor) -> Tensor:
         """An exploring action tanh(mu + sigma eps): ``sample``'s action, without its log-probability."""
         mu, log_std = self._gaussian(obs)
-        return torch.tanh(mu + log_std.exp() * torch.randn_like(mu))
+        # tanh(mu + exp(log_std) eps) in place on the fresh tensors: the same numbers, fewer allocations
+        return log_std.exp_().mul_(torch.randn_like(mu)).add_(mu).tanh_()
 
     def sample(self, obs: Tensor, eps: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Reparameterised sample u = mu + sigma eps and its log-probability: (B, A), (B,)."""

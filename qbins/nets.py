@@ -61,14 +61,20 @@ class EnsembleMLP(nn.Module):
 
 
 def run(module: nn.Module, x: Tensor) -> Tensor:
-    """``module(x)`` without ``nn.Module.__call__`` (so without hooks), into ``nn.Sequential``s.
+    """``module(x)`` without ``nn.Module.__call__`` (so without hooks), into ``nn.Sequential``s;
+    ``nn.Linear`` and (not in-place) ``nn.ReLU`` straight to their builtins (what their ``forward`` calls).
 
     The same operations, so the same numbers; on a CPU that call costs about as much as the
     arithmetic of a batch-1 forward of a 256-unit MLP (the acting path at every env step)."""
-    if isinstance(module, nn.Sequential):
+    kind = type(module)
+    if kind is nn.Sequential:
         for m in module:
             x = run(m, x)
         return x
+    if kind is nn.Linear:
+        return F.linear(x, module.weight, module.bias)
+    if kind is nn.ReLU and not module.inplace:
+        return torch.relu(x)
     return module.forward(x)
 
 

@@ -133,6 +133,30 @@ def test_hook_free_forward_is_the_module_call(layer_norm):
     assert torch.equal(run(net, x), net(x))
     actor = SquashedGaussianActor(3, 2, (16, 16), layer_norm)
     assert torch.equal(actor.forward(x), torch.tanh(actor.mu(actor.trunk(x))))
+    inplace = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(inplace=True), torch.nn.Linear(4, 2))
+    assert torch.equal(run(inplace, x), inplace(x))  # an in-place ReLU goes through its own forward
+
+
+@pytest.mark.parametrize("exploration", ["gaussian", "ou"])
+def test_deterministic_explore_is_the_noisy_clipped_action(exploration):
+    """The in-place exploring action equals clip(pi(s) + noise, -1, 1) from the same draws, and
+    leaves the OU state (its noise) as the draw made it."""
+    sigma = 0.5 if exploration == "gaussian" else 20.0  # OU's step noise is sigma sqrt(dt): large enough to clip
+    ce = agent("ce", exploration=exploration, exploration_noise=sigma)
+    obs = torch.randn(64, OBS)
+    ce.reset_noise()
+    torch.manual_seed(5)
+    explored = ce.explore(obs)
+    noise = ce.ou_state.clone() if exploration == "ou" else None
+    torch.manual_seed(5)
+    if exploration == "ou":
+        ce.reset_noise()
+        expected_noise = sigma * 1e-2**0.5 * torch.randn_like(ce.ou_state)  # no theta term: the state starts at 0
+        assert torch.equal(noise, expected_noise)
+    else:
+        expected_noise = sigma * torch.randn(64, ce.act_dim)
+    expected = (ce.actor(obs) + expected_noise).clamp(-1.0, 1.0)
+    assert torch.equal(explored, expected) and (explored.abs() == 1).any()
 
 
 def test_sac_explores_with_samples_action_and_draws():

@@ -23,6 +23,11 @@ def test_episode_means_update_metrics_and_sums_rewards():
     ep.add_update({"critic_loss": torch.tensor(1.0)})
     ep.add_update({"critic_loss": torch.tensor(3.0), "actor_loss": torch.tensor(-4.0)})
     ep.add_update({})  # a step without an update (warm-up) adds nothing
+    population = torch.tensor([5.0, 7.0])  # a population's metric: each seed's sum starts from a view
+    ours = Episode(start_s=0.0)
+    ours.add_update({"critic_loss": population[0]})
+    ours.add_update({"critic_loss": population[1]})
+    assert population.tolist() == [5.0, 7.0] and ours.sums["critic_loss"].item() == 12.0  # summed into a copy
     m = ep.metrics(time_s=1.5, train_time_s=10.0)
     assert m == {
         "return": -3.0,

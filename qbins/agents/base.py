@@ -85,12 +85,13 @@ class Agent(nn.Module):
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action in [-1, 1]^A for one observation (or a batch)."""
         x = torch.from_numpy(np.asarray(obs, dtype=np.float32))
-        if self.device.type != "cpu":
+        on_cpu = self.device.type == "cpu"
+        if not on_cpu:
             x = x.to(self.device)
         single = x.dim() == 1
         x = x.reshape(1, -1) if single else x
         a = self.actor.forward(x) if deterministic else self.explore(x)  # no module hooks on the acting path
-        a = a.cpu().numpy()
+        a = a.numpy() if on_cpu else a.cpu().numpy()
         return a[0] if single else a
 
     def extra_state(self) -> dict:

@@ -75,7 +75,7 @@ class DeterministicAgent(Agent):
             noise = self.ou_state
         else:
             noise = sigma * torch.randn_like(a)
-        return (a + noise).clamp(-1.0, 1.0)
+        return a.add_(noise).clamp_(-1.0, 1.0)  # a is the actor's fresh output: in place, the same numbers
 
     def _noise(self, batch: Batch) -> Tensor:
         """Standard normal draws for target policy smoothing (zeros when it is off)."""

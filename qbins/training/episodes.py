@@ -70,9 +70,16 @@ class Episode:
         self.length += 1
 
     def add_update(self, metrics: dict[str, torch.Tensor]) -> None:
+        sums, values = [], []
         for k, v in metrics.items():
-            self.sums[k] = self.sums[k] + v if k in self.sums else v
             self.counts[k] += 1
+            if k in self.sums:
+                sums.append(self.sums[k])
+                values.append(v)
+            else:  # the episode's first: a copy of its own (v may be a view of a population's metrics)
+                self.sums[k] = v.clone()
+        if sums:  # one dispatch for all the metrics: the same additions as one `+` each
+            torch._foreach_add_(sums, values)
 
     def metrics(self, time_s: float, train_time_s: float) -> dict[str, float]:
         """The episode's row of metrics: return, length, times, the mean of every update metric."""
