@@ -131,15 +131,11 @@ def main() -> None:
             f"{1e3 * gc_stats['late_s']:.1f} ms"
         )
         med = 1e6 * statistics.median(updates)
-        learn = a.steps - a.warmup
-        rest = 1e6 * (spent["whole loop"] - spent["final test"] - spent["update (with sampling)"]) / learn
-        print(
-            f"  median update (with sampling) {med:.1f} us; a learning step's median update + the rest: "
-            f"{med + rest:.1f} us ({1e6 / (med + rest):.1f} steps/s), the rest {rest:.1f} us per learning step"
-        )
+    learn_step = 1e6 / summary["learn_steps_per_s"]
     print(
-        f"  the run's own learn_steps_per_s: {summary['learn_steps_per_s']:.1f} "
-        f"({1e6 / summary['learn_steps_per_s']:.1f} us per learning step; compile {summary['compile_time_s']:.1f} s)"
+        f"  the run's own learn_steps_per_s: {summary['learn_steps_per_s']:.1f} ({learn_step:.1f} us per learning "
+        f"step, compile {summary['compile_time_s']:.1f} s excluded)"
+        + (f"; minus the median update: {learn_step - med:.1f} us" if updates else "")
     )
 
 
