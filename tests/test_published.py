@@ -137,31 +137,56 @@ def test_paper_task_scores_put_random_play_at_0_and_the_best_agent_at_1(tmp_path
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000
 
 
-def test_compare_links_its_figure_relative_to_the_page(tmp_path):
-    """`qbins compare --markdown DIR/page.md --figure DIR/figs/p.png`: the page's image link resolves
-    from the page's folder (it linked by the bare file name, a broken link whenever the two differ)."""
+def _study_from_committed(tmp_path, runs: dict[str, list[int]]):
+    """A study directory holding the committed MuJoCo runs of ``{label: seeds}`` (every task)."""
     import shutil
-    from pathlib import Path
-
-    from qbins.cli import main
 
     src = Path(__file__).resolve().parents[1] / "docs" / "studies" / "mujoco-100k"
     study = tmp_path / "study"
     study.mkdir()
     table = pd.read_csv(src / "results.csv")
-    keep = table[(table.status == "ok") & (table.label == "ce_plus") & table.seed.isin([1, 2])]
-    assert sorted(keep.env) == sorted(["HalfCheetah-v4", "Hopper-v4", "Walker2d-v4"] * 2)
+    wanted = np.zeros(len(table), bool)
+    for label, seeds in runs.items():
+        wanted |= (table.label == label).to_numpy() & table.seed.isin(seeds).to_numpy()
+    keep = table[(table.status == "ok").to_numpy() & wanted]
     keep.to_csv(study / "results.csv", index=False)
     for p in keep.path:
         (study / p).mkdir(parents=True)
         for f in ("config.json", "metrics.csv", "summary.json"):
             shutil.copy(src / p / f, study / p / f)
+    return study, keep
+
+
+def test_compare_links_its_figure_relative_to_the_page(tmp_path):
+    """`qbins compare --markdown DIR/page.md --figure DIR/figs/p.png`: the page's image link resolves
+    from the page's folder (it linked by the bare file name, a broken link whenever the two differ)."""
+    from qbins.cli import main
+
+    study, keep = _study_from_committed(tmp_path, {"ce_plus": [1, 2, 3]})
+    assert sorted(keep.env) == sorted(["HalfCheetah-v4", "Hopper-v4", "Walker2d-v4"] * 3)
     page, figure = tmp_path / "docs" / "page.md", tmp_path / "docs" / "figs" / "p.png"
     assert main(["compare", str(study), "--markdown", str(page), "--figure", str(figure)]) == 0
     [link] = [line for line in page.read_text().splitlines() if line.startswith("![")]
     assert link == "![performance profiles](figs/p.png)" and (page.parent / "figs" / "p.png").is_file()
     assert published.figure_link(figure, None) == "p.png"
     assert published.figure_link(tmp_path / "a" / "f.png", tmp_path / "b" / "page.md") == "../a/f.png"
+
+
+def test_an_agent_with_too_few_seeds_is_left_out_of_the_aggregates_not_the_others(tmp_path):
+    """One seed of ``ce`` on every task once cut every agent to one run and dropped the probability
+    of improvement and the figure; it is left out (and named) and the others keep theirs."""
+    from qbins.cli import main
+
+    study, keep = _study_from_committed(tmp_path, {"ce_plus": [1, 2, 3], "sac": [1, 2, 3], "ce": [1]})
+    assert (keep.label == "ce").sum() == 3
+    page = tmp_path / "page.md"
+    assert main(["compare", str(study), "--markdown", str(page), "--figure", str(tmp_path / "p.png")]) == 0
+    text = page.read_text()
+    aggregates = text[text.index("### Aggregates") :]
+    assert "Left out until they have 3 seeds on every task: ce (fewest 1)." in aggregates
+    assert "3 seeds per task." in aggregates and "| ce |" not in aggregates.split("### Cost")[0]
+    assert "| ce_plus |" in aggregates and "| sac |" in aggregates
+    assert "P(ce_plus > sac) = " in aggregates and "![performance profiles](p.png)" in aggregates
 
 
 def test_the_performance_profile_legend_names_each_agents_line():

@@ -34,6 +34,9 @@ def _seeded_bootstrap(seed: int):
         np.random.set_state(state)
 
 
+AGGREGATE_MIN_SEEDS = 3  # an agent with fewer seeds on some task would cut every agent's matrix to them
+
+
 def normalise(scores: pd.DataFrame, random: dict[str, float], reference: dict[str, float]) -> pd.DataFrame:
     """Scores rescaled per task: (x - random) / (reference - random): a random policy is 0 and the
     reference is 1 (MuJoCo: the published SAC at 1M steps)."""

@@ -15,6 +15,7 @@ import pandas as pd
 
 from qbins.analysis import stats
 from qbins.analysis.aggregate import (  # noqa: F401 (normalise, aggregates: also read from here)
+    AGGREGATE_MIN_SEEDS,
     aggregates,
     normalise,
     performance_profile,
@@ -111,24 +112,37 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
     """rliable's aggregates of the agents that ran every task, normalised to random = 0 and the
     published SAC at 1M = 1, P(ce_plus > sac / td3), and the performance profile figure."""
     random = meta["random"]["scores"]
-    mats, tasks, seeds = score_matrices(normalise(ours, random, reference))
+    scores = normalise(ours, random, reference)
+    # an agent with fewer seeds on some task stays out: its bootstrap would be degenerate (one run)
+    # and it must not hide the others' aggregates; it is named
+    fewest = scores.groupby(["label", "task"]).seed.nunique().groupby("label").min()
+    on_every = scores.groupby("label").task.nunique() == scores.task.nunique()
+    few = [lab for lab in fewest.index if on_every[lab] and fewest[lab] < AGGREGATE_MIN_SEEDS]
+    mats, tasks, seeds = score_matrices(scores[~scores.label.isin(few)])
     if not mats:
-        return ["Not yet: no agent has runs on every task of the study."]
+        return [f"Not yet: no agent has {AGGREGATE_MIN_SEEDS} or more runs on every task of the study."]
     agg = aggregates(mats)
+    left_out = (
+        f" Left out until they have {AGGREGATE_MIN_SEEDS} seeds on every task: "
+        + ", ".join(f"{lab} (fewest {fewest[lab]})" for lab in few)
+        + "."
+        if few
+        else ""
+    )
     lines = [
         "Normalised per task: (return - random) / (published SAC at 1M - random); random = "
         + ", ".join(f"{t} {v:,.1f}" for t, v in random.items() if t in tasks)
         + f" ({meta['random']['protocol']}); published SAC at 1M = "
         + ", ".join(f"{t} {v:,.0f}" for t, v in reference.items() if t in tasks)
-        + f". Tasks: {', '.join(tasks)}; {runs_text(mats)}.",
+        + f". Tasks: {', '.join(tasks)}; {runs_text(mats)}.{left_out}",
         "",
         *aggregate_table(agg),
     ]
     for other in ("sac", "td3"):
-        if "ce_plus" in mats and other in mats and seeds >= 2:
+        if "ce_plus" in mats and other in mats:
             p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
             lines.append(f"\nP(ce_plus > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
-    if figure is not None and seeds >= 2:
+    if figure is not None:
         path = performance_profile(mats, figure, title=f"MuJoCo at {ours.steps.max():,} steps")
         lines += ["", f"![performance profiles]({figure_link(path, markdown)})"]
     return lines

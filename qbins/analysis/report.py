@@ -19,6 +19,7 @@ import pandas as pd
 from qbins import io
 from qbins.analysis import claims as claims_mod
 from qbins.analysis import timing
+from qbins.analysis.aggregate import AGGREGATE_MIN_SEEDS
 from qbins.analysis.figures import colours, task_figures
 from qbins.analysis.load import Study, load_study
 from qbins.analysis.render import Block, figure_link, to_html, to_markdown  # noqa: F401  (re-exported)
@@ -216,9 +217,6 @@ def _result_blocks(tables: dict[str, pd.DataFrame]) -> list[Block]:
             "paired t-test (seed k with seed k; effect size d_z) and Welch's t-test (Cohen's d)",
         ),
     ]
-
-
-AGGREGATE_MIN_SEEDS = 3  # an agent with fewer seeds per task would cut every agent's matrix to them
 
 
 def _aggregate_blocks(study: Study, figdir: Path) -> list[Block]:
