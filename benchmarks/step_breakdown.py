@@ -51,12 +51,13 @@ def main() -> None:
         if phase == "start":
             gc_stats["t0"] = time.perf_counter()
         else:
+            dt = time.perf_counter() - gc_stats["t0"]
             gc_stats["n"] += 1
             gc_stats["gen"][info["generation"]] += 1
-            gc_stats["s"] += time.perf_counter() - gc_stats["t0"]
+            gc_stats["s"] += dt
             if len(updates) > 5:  # past the compiling first updates
                 gc_stats["late_n"] += 1
-                gc_stats["late_s"] += time.perf_counter() - gc_stats["t0"]
+                gc_stats["late_s"] += dt
 
     gc.callbacks.append(on_gc)
     updates: list[float] = []  # each update's time: the median leaves out the compiling first call

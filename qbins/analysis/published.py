@@ -118,7 +118,7 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
     fewest = scores.groupby(["label", "task"]).seed.nunique().groupby("label").min()
     on_every = scores.groupby("label").task.nunique() == scores.task.nunique()
     few = [lab for lab in fewest.index if on_every[lab] and fewest[lab] < AGGREGATE_MIN_SEEDS]
-    mats, tasks, seeds = score_matrices(scores[~scores.label.isin(few)])
+    mats, tasks, _ = score_matrices(scores[~scores.label.isin(few)])
     if not mats:
         return [f"Not yet: no agent has {AGGREGATE_MIN_SEEDS} or more runs on every task of the study."]
     agg = aggregates(mats)
