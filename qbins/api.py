@@ -11,7 +11,7 @@ returns = run.evaluate(episodes=100)  # deterministic test episodes
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -39,6 +39,30 @@ class Run:
     agent: Agent
     summary: dict[str, Any]
     path: Path | None = None
+    env: str | None = None  # the env id to act and evaluate on, when not the config's (``load(..., env=)``)
+
+    def _env_id(self, env: EnvLike | None = None) -> str:
+        """The id to make the task from: ``env`` if given, else the Run's, else the config's; a
+        factory or instance id of another process is refused with how to pass the env."""
+        if env is not None:
+            return env_id(env)
+        chosen = self.env or self.config.env
+        if chosen.startswith("qbins-user/") and chosen not in gym.registry:
+            where = f"run {str(self.path)!r}" if self.path is not None else "this run"
+            raise QbinsError(
+                f"{where} was trained on an env factory or instance ({chosen!r} exists only in the process that "
+                "trained it): pass the env, e.g. qbins.load(run_dir, env=MyEnv), run.evaluate(env=...) or "
+                "qbins evaluate RUN_DIR --env ID"
+            )
+        return chosen
+
+    def __repr__(self) -> str:
+        s = self.summary
+        ret = s.get("eval_return_mean")
+        test = f", test return {ret:.1f} over {s.get('eval_episodes')} episodes" if isinstance(ret, float) else ""
+        where = f", path={str(self.path)!r}" if self.path is not None else ""
+        steps = s.get("total_steps", self.config.steps)
+        return f"Run({self.config.agent} on {self.config.env}, seed {self.config.seed}, {steps:,} steps{test}{where})"
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action for ``obs`` in the env's action bounds (like SB3's ``predict``, without state)."""
@@ -49,17 +73,18 @@ class Run:
     @cached_property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) of the env's own action space."""
-        env = make_env(self.config.env)
+        env = make_env(self._env_id())
         space = env.unwrapped.action_space
         env.close()
         return space.low, space.high
 
-    def evaluate(self, episodes: int = 100, seed: int | None = None) -> np.ndarray:
-        """Returns of ``episodes`` deterministic test episodes."""
+    def evaluate(self, episodes: int = 100, seed: int | None = None, env: EnvLike | None = None) -> np.ndarray:
+        """Returns of ``episodes`` deterministic test episodes (on ``env`` if given: an id, an instance
+        or a factory, e.g. for a run trained on a factory, loaded in another process)."""
         if episodes <= 0:
             raise QbinsError(f"episodes={episodes} is invalid: must be a positive integer")
         seed = self.config.seed + TEST_SEED_OFFSET if seed is None else seed
-        return evaluate_agent(self.agent, self.config.env, episodes, seed)
+        return evaluate_agent(self.agent, self._env_id(env), episodes, seed)
 
 
 EnvLike = str | gym.Env | Callable[[], gym.Env]
@@ -113,7 +138,7 @@ def env_id(env: EnvLike) -> str:
 
 
 def make_config(agent: str = "ce", env: EnvLike = "Pendulum-v1", /, **overrides: Any) -> Config:
-    """Resolved config: field defaults < agent defaults < task preset (Table 2) < ``overrides``.
+    """Resolved config: field defaults < task preset (Table 2) < agent defaults < ``overrides``.
     ``env``: an id, ``module:EnvId``, a ``gymnasium.Env`` or a zero-argument factory (see ``env_id``)."""
     return resolve(agent, env_id(env), overrides)
 
@@ -124,16 +149,20 @@ def train(
     out: str | Path | None = None,
     progress: bool | None = True,
     overwrite: bool = False,
+    callbacks: Sequence[Callable] = (),
     **overrides: Any,
 ) -> Run:
     """Train an agent (name or full Config) and return the Run; writes ``out`` if given.
+
+    ``callbacks``: functions of a ``qbins.CallbackInfo`` called at every episode end and evaluation;
+    one that returns ``False`` stops the run early, which then ends as a normal finished run.
 
     ``env``: a Gymnasium id, ``module:EnvId``, a ``gymnasium.Env`` or a zero-argument factory
     (``env_id`` says how each is made again for evaluation). Shows the CLI's progress line
     unless ``progress=False``. ``out`` must not hold a run already unless ``overwrite=True``;
     ``resume`` continues one."""
     cfg = agent if isinstance(agent, Config) else make_config(agent, env, **overrides)
-    summary, trained = _train(cfg, out, progress=progress, overwrite=overwrite)
+    summary, trained = _train(cfg, out, progress=progress, overwrite=overwrite, callbacks=callbacks)
     return Run(cfg, trained, summary, Path(out) if out is not None else None)
 
 
@@ -144,6 +173,7 @@ def train_population(
     out: str | Path | None = None,
     progress: bool | None = True,
     overwrite: bool = False,
+    callbacks: Sequence[Callable] = (),
     **overrides: Any,
 ) -> list[Run]:
     """Train several seeds of one config in one process (their updates batched, one matmul per
@@ -154,7 +184,7 @@ def train_population(
     seeds = [int(s) for s in seeds]
     cfgs = [base.replace(seed=s) for s in seeds]
     outs = [Path(out) / f"seed_{s}" for s in seeds] if out is not None else None
-    results = _train_population(cfgs, outs, progress=progress, overwrite=overwrite)
+    results = _train_population(cfgs, outs, progress=progress, overwrite=overwrite, callbacks=callbacks)
     for result, _ in results:
         if isinstance(result, BaseException):
             raise result
@@ -178,8 +208,11 @@ def resume(run_dir: str | Path, progress: bool | None = False) -> Run:
     return Run(cfg, trained, summary, path)
 
 
-def load(run_dir: str | Path) -> Run:
-    """Load a run directory written by ``train`` (config.json, checkpoint.pt, summary.json)."""
+def load(run_dir: str | Path, env: EnvLike | None = None) -> Run:
+    """Load a run directory written by ``train`` (config.json, checkpoint.pt, summary.json).
+
+    ``env``: the task to act and evaluate on (an id, an instance or a factory), needed for a run
+    trained on a factory or an env instance, whose id exists only in the process that trained it."""
     path = Path(run_dir)
     ckpt_path = path / "checkpoint.pt"
     if not path.is_dir():
@@ -196,4 +229,4 @@ def load(run_dir: str | Path) -> Run:
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise QbinsError(f"cannot load {str(ckpt_path)!r}: not a valid qbins checkpoint ({reason[:200]})") from None
     summary = io.read_json(path / "summary.json") if (path / "summary.json").is_file() else {}
-    return Run(cfg, agent, summary, path)
+    return Run(cfg, agent, summary, path, env_id(env) if env is not None else None)

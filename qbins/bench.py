@@ -212,8 +212,30 @@ def sbx_env_rate(algo: str, warmup: int, steps: int, env: str = ENV) -> float | 
     return steps / (time.perf_counter() - t0)
 
 
-# bare names run as ``qbins train`` does by default (compile=auto: compiled for the preset's 20k steps)
-DEFAULT_VARIANTS = ("ce", "ce+eager", "kl", "sac", "sac+eager", "td3", "ctd4", "ce+bf16")
+# bare names run as ``qbins train`` does by default (compile=auto: compiled for the preset's 20k steps);
+# ``sac+updates_per_step=2``: what one env step costs at two updates per step
+DEFAULT_VARIANTS = (
+    "ce",
+    "ce+eager",
+    "kl",
+    "sac",
+    "sac+eager",
+    "td3",
+    "ctd4",
+    "ce+bf16",
+    "sac_ce",
+    "sac+updates_per_step=2",
+)
+# the MuJoCo recipe's ingredients, each against sac (docs/performance.md): qbins bench --agents *RECIPE_VARIANTS
+RECIPE_VARIANTS = (
+    "sac",
+    "sac+reward_scale=auto",
+    "sac+obs_norm=true",
+    "sac+updates_per_step=2",
+    "sac_ce",  # support=auto on MuJoCo
+    "sac_ce+support=scaled",
+    "sac_ce+support=scaled+obs_norm=true",
+)
 
 
 def _time_contender(

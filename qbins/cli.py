@@ -11,18 +11,19 @@ import time
 import warnings
 from pathlib import Path
 
+from qbins.config import steps_arg
 from qbins.errors import QbinsError
 
 
 def _train(args: argparse.Namespace) -> int:
-    from qbins import api, io
+    from qbins import api
     from qbins.agents import build_agent
     from qbins.config import parse_sets
     from qbins.envs import dims, make_env
 
     if args.resume is not None:
         run = api.resume(args.resume, progress=True)
-        print(json.dumps(io.finite({k: v for k, v in run.summary.items() if k != "torch_version"}), indent=2))
+        print(summary_lines(run.summary, args.resume))
         return 0
     overrides = parse_sets(args.set)
     if args.config is not None:
@@ -71,9 +72,27 @@ def _train(args: argparse.Namespace) -> int:
     if args.out is None:
         raise QbinsError("--out is required: the run directory to write")
     run = api.train(cfg, out=args.out, progress=True, overwrite=args.force)
-    s = run.summary
-    print(json.dumps(io.finite({k: v for k, v in s.items() if k != "torch_version"}), indent=2))
+    print(summary_lines(run.summary, args.out))
     return 0
+
+
+def summary_lines(s: dict, out) -> str:
+    """The few lines ``qbins train`` ends with: where the run is and what it measured (the rest is in
+    its summary.json)."""
+
+    def num(key: str, fmt: str) -> str:
+        v = s.get(key)
+        return format(v, fmt) if isinstance(v, int | float) and v == v else "n/a"
+
+    lines = [
+        f"run: {out} ({s.get('agent')} on {s.get('env')}, seed {s.get('seed')})",
+        f"trained: {s.get('total_steps', 0):,} steps, {s.get('episodes', 0):,} episodes in "
+        f"{num('wall_time_s', '.1f')} s ({num('learn_steps_per_s', '.1f')} learning steps/s)",
+        f"test return: {num('eval_return_mean', '.1f')} +- {num('eval_return_std', '.1f')} over "
+        f"{s.get('eval_episodes', 0)} episodes; Q MAE {num('q_mae', '.3g')}",
+        f"summary: {Path(out) / 'summary.json'}",
+    ]
+    return "\n".join(lines)
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -86,7 +105,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    run = api.load(args.run_dir)
+    run = api.load(args.run_dir, env=args.env)
     returns = run.evaluate(args.episodes, seed=args.seed)
     result = {
         "run_dir": str(run.path),
@@ -249,7 +268,7 @@ def _add_train(sub) -> None:
     )
     t.add_argument("--env", default=None, help="Gymnasium id with a Box action space (default Pendulum-v1)")
     t.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
-    t.add_argument("--steps", type=int, default=None, help="env steps (default: the task preset's budget)")
+    t.add_argument("--steps", type=steps_arg, default=None, help="env steps (default: the task preset's budget)")
     t.add_argument("--out", default=None, help="run directory to write (required unless --dry-run or --resume)")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
     t.add_argument("--no-eval", action="store_true", help="skip periodic and final evaluation (for timing)")
@@ -281,6 +300,11 @@ def _add_evaluate(sub) -> None:
     e.add_argument(
         "--threads", type=int, default=1, help="torch threads (default: %(default)s; one is fastest for one policy)"
     )
+    e.add_argument(
+        "--env",
+        default=None,
+        help="the task to evaluate on (an id or module:EnvId): needed for a run trained on an env factory or instance",
+    )
     e.set_defaults(func=_evaluate)
 
 
@@ -302,7 +326,7 @@ def _add_study(sub) -> None:
     st.add_argument("--envs", nargs="+", default=None, help="task ids (replace the preset's)")
     st.add_argument("--agents", nargs="+", default=None, help=f"agents (replace the preset's): {', '.join(AGENTS)}")
     st.add_argument("--seeds", default=None, help="e.g. 1-30 or 1,2,5-7")
-    st.add_argument("--steps", type=int, default=None, help="steps per run (default: preset / task budget)")
+    st.add_argument("--steps", type=steps_arg, default=None, help="steps per run (default: preset / task budget)")
     st.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field in every run")
     st.add_argument("--out", default=None, help="study directory (default runs/study-PRESET)")
     st.add_argument("--executor", choices=["local", "ray"], default="local")
@@ -376,7 +400,7 @@ def _add_bench(sub) -> None:
     b.add_argument(
         "--envs", nargs="+", default=["Pendulum-v1"], help="tasks to time every contender on (e.g. HalfCheetah-v4)"
     )
-    b.add_argument("--steps", type=int, default=2000, help="timed env steps after the warm-up")
+    b.add_argument("--steps", type=steps_arg, default=2000, help="timed env steps after the warm-up")
     b.add_argument("--warmup", type=int, default=1000)
     b.add_argument("--repeats", type=int, default=3)
     b.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
@@ -401,6 +425,17 @@ def _sigterm(signum, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``qbins`` command; its messages name settings as the CLI takes them (``--set KEY=VALUE``)."""
+    from qbins import config
+
+    before, config.SYNTAX["style"] = config.SYNTAX["style"], "cli"
+    try:
+        return _main(argv)
+    finally:
+        config.SYNTAX["style"] = before
+
+
+def _main(argv: list[str] | None = None) -> int:
     import os
 
     if os.getcwd() not in sys.path:  # `--env my_module:MyEnv-v0` finds my_module.py here, as `python -m` would

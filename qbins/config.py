@@ -2,7 +2,9 @@
 
 One flat config holds the run settings and every agent's hyperparameters: an agent reads the
 fields it uses and ignores the others (``qbins.agents.AGENTS[name].uses`` lists them). A config
-is resolved in layers: field defaults < agent defaults < task preset < user overrides.
+is resolved in layers, each over the one before: qbins's field defaults < the task preset < the
+agent's own defaults (the settings that define it, e.g. ctd4_authors' learning rates) < the user's
+overrides (``--set``, keyword arguments).
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ Target = Literal["c51", "hl_gauss", "two_hot"]
 Loss = Literal["ce", "kl", "hellinger", "wasserstein"]
 TwinReduce = Literal["min", "mean"]
 CriticInit = Literal["default", "neutral"]
-Support = Literal["fixed", "auto"]
+Support = Literal["fixed", "auto", "scaled"]
+RewardScale = Literal["none", "auto"]
 CompileMode = bool | Literal["auto"]
 
 
@@ -61,12 +64,17 @@ class Config:
         10_000, "save everything needed to resume the run every N steps, at the next episode end (0: never)"
     )
     threads: int = _f(
-        0, "torch intra-op threads (0: shared: the CPUs divided among the qbins trainers running; N: exactly N)"
+        0,
+        "torch intra-op threads (0: the CPUs divided among the qbins trainers running when the run starts, kept for "
+        "its life; N: exactly N)",
     )
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
     actor_lr: float = _f(3e-4, "actor Adam learning rate (Table 2)")
     critic_lr: float = _f(3e-4, "critic Adam learning rate (Table 2)")
-    gamma: float = _f(0.99, "discount factor")
+    gamma: float = _f(
+        0.99,
+        "discount factor, or auto: clip((T/5 - 1) / (T/5), 0.95, 0.995) for the task's time limit T (0.995 at 1,000)",
+    )
     tau: float = _f(0.005, "Polyak rate of the target networks")
     batch_size: int = _f(256, "minibatch size")
     buffer_size: int = _f(1_000_000, "replay buffer capacity")
@@ -96,15 +104,28 @@ class Config:
     critic_init_value: float | None = _f(None, "centre of the neutral start (None: 0, clamped into the support)")
     layer_norm: bool = _f(False, "LayerNorm before every hidden ReLU of every MLP (actor and critics)")
     support: Support = _f(
-        "fixed", "categorical support: fixed ([v_min, v_max]) or auto (set from the warm-up's returns; see README)"
+        "fixed",
+        "categorical support: fixed ([v_min, v_max]), auto (set from the warm-up's returns; see README) or scaled "
+        "(rewards divided online by max(std(G), max|G| / reward_g_max), atoms fixed on [-reward_g_max, reward_g_max], "
+        "101 of them unless num_atoms/v_min/v_max are given)",
     )
     support_reach: float = _f(
         0.0,
         "support=auto: widen each side by at least N x the warm-up's largest |reward| / (1 - gamma) (0: by the "
         "warm-up returns' own range only); tasks without a hand-set support get 4",
     )
+    reward_scale: RewardScale = _f(
+        "none",
+        "scalar and Gaussian critics: none, or auto (the rewards divided as support=scaled divides them; the matched "
+        "control of a scaled categorical critic)",
+    )
+    reward_g_max: float = _f(5.0, "support=scaled / reward_scale=auto: G_max, the scaled returns' bound (SimbaV2: 5)")
+    obs_norm: bool = _f(False, "normalise observations with their running mean and variance (float64, per seed)")
+    updates_per_step: int = _f(1, "gradient updates per environment step after the warm-up")
     alpha_lr: float = _f(3e-4, "SAC temperature learning rate")
-    init_alpha: float = _f(1.0, "SAC initial temperature")
+    init_alpha: float = _f(
+        1.0, "SAC initial temperature (0.01 where rewards are scaled: support=scaled or reward_scale=auto, as SimbaV2)"
+    )
     target_entropy: float | None = _f(None, "SAC target entropy (None: -|A|)")
 
     def __post_init__(self) -> None:
@@ -119,7 +140,7 @@ class Config:
                 raise QbinsError(f"{f.name}={value} is invalid: must be a finite number")
         if not 0 <= self.seed <= MAX_SEED:
             raise QbinsError(f"seed={self.seed} is invalid: allowed 0 <= seed <= {MAX_SEED} (2**32 - 1)")
-        positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics"]
+        positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics", "updates_per_step"]
         for name in positive:
             if getattr(self, name) <= 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
@@ -128,6 +149,8 @@ class Config:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if self.checkpoint_every < 0:
             raise QbinsError(f"checkpoint_every={self.checkpoint_every} is invalid: must be >= 0 (0: no checkpoints)")
+        if not self.reward_g_max > 0:  # before the support check: support=scaled derives v_min/v_max from it
+            raise QbinsError(f"reward_g_max={self.reward_g_max} is invalid: must be > 0")
         if self.num_atoms < 2:
             raise QbinsError(f"num_atoms={self.num_atoms} is invalid: need at least 2")
         if not self.v_min < self.v_max:
@@ -196,6 +219,11 @@ def check_type(key: str, value: Any) -> Any:
     are); anything else raises QbinsError naming the key, the value and the type allowed. JSON
     strings are never coerced: ``"compile": "false"`` is an error, not a truthy string."""
     t = _hints()[key]
+    if key == "gamma" and value == "auto":
+        raise QbinsError(
+            "gamma='auto' is set from a task's time limit when a config is resolved for it (--set gamma=auto, "
+            "qbins.make_config(..., gamma='auto')): a Config takes a number, 0 < gamma <= 1"
+        )
     ok = None
     if t == CompileMode:
         ok = value if isinstance(value, bool) or value == "auto" else None
@@ -249,6 +277,11 @@ def _literal_values(name: str) -> tuple[str, ...]:
     return get_args(t) if get_origin(t) is Literal else ()
 
 
+def scales_rewards(cfg: Config) -> bool:
+    """Whether the networks see rewards divided by a running scale (support=scaled, reward_scale=auto)."""
+    return cfg.support == "scaled" or cfg.reward_scale == "auto"
+
+
 def config_defaults() -> dict[str, Any]:
     """Field name -> default: what a key missing from an older run's config.json counts as."""
     return {f.name: f.default for f in dataclasses.fields(Config) if f.default is not dataclasses.MISSING}
@@ -272,7 +305,7 @@ def parse_value(key: str, text: str) -> Any:
     try:
         if get_origin(t) is Literal:
             return text
-        if t == CompileMode and text.lower() == "auto":
+        if (t == CompileMode or key == "gamma") and text.lower() == "auto":
             return "auto"
         if t is bool or t == CompileMode:
             if text.lower() in ("1", "true", "yes"):
@@ -285,13 +318,38 @@ def parse_value(key: str, text: str) -> Any:
         if t == tuple[int, ...]:
             return tuple(int(x) for x in text.split(",") if x.strip())
         if t is int:
-            f = float(text)
-            if f != int(f):
-                raise ValueError
-            return int(f)
+            return parse_count(text)
         return t(text)
     except (ValueError, OverflowError):
         raise QbinsError(f"{key}={text!r} is invalid: expected {_type_name(t)}") from None
+
+
+_SUFFIXES = {"k": 1_000, "m": 1_000_000}
+
+
+def parse_count(text: str) -> int:
+    """An integer written as 20000, 20_000, 2e4, 20k or 1.5M (an int-valued float or a k/M suffix);
+    ValueError for anything else (a fraction, 1.5k of 1,500.5 ...)."""
+    t = str(text).strip().replace("_", "")
+    scale = _SUFFIXES.get(t[-1:].lower(), 1) if t else 1
+    if scale != 1:
+        t = t[:-1]
+    f = float(t) * scale
+    if not math.isfinite(f) or f != int(f):
+        raise ValueError(f"{text!r} is not a whole number")
+    return int(f)
+
+
+def steps_arg(text: str) -> int:
+    """argparse type of ``--steps``: ``parse_count`` with the error naming the flag."""
+    import argparse
+
+    try:
+        return parse_count(text)
+    except (ValueError, OverflowError):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a whole number of steps: e.g. 100000, 1e5, 100k or 1M"
+        ) from None
 
 
 def parse_sets(items: list[str] | None) -> dict[str, Any]:
@@ -346,7 +404,7 @@ PRESETS.update({env_id: dict(_MUJOCO) for env_id in MUJOCO_IDS})
 
 
 def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Config:
-    """Config for ``agent`` on ``env``: defaults < agent defaults < task preset < ``overrides``."""
+    """Config for ``agent`` on ``env``: defaults < task preset < agent defaults < ``overrides``."""
     from qbins.envs import canonical_env_id
     from qbins.registry import get_agent_spec
 
@@ -354,13 +412,28 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
     env = canonical_env_id(env)
     for key, chosen in (("agent", agent), ("env", env)):
         if key in (overrides or {}) and overrides[key] != chosen:
-            raise QbinsError(f"{key}={overrides[key]!r} cannot be overridden: choose it with --{key} (here {chosen!r})")
+            how = f"--{key}" if SYNTAX["style"] == "cli" else f"the {key} argument"
+            raise QbinsError(f"{key}={overrides[key]!r} cannot be overridden: choose it with {how} (here {chosen!r})")
     user = dict(overrides or {})
     values: dict[str, Any] = {"agent": agent, "env": env}
-    values.update(spec.defaults)
     values.update(PRESETS.get(env, {}))
+    values.update(spec.defaults)  # an agent's defining settings beat a task's preset
     values.update(user)
     values["agent"], values["env"] = agent, canonical_env_id(values.get("env", env))
+    if values.get("gamma") == "auto":
+        from qbins.envs import time_limit
+        from qbins.normalise import auto_gamma
+
+        values["gamma"] = auto_gamma(time_limit(values["env"]), values["env"])
+    if (
+        spec.actor == "sac"
+        and "init_alpha" not in user
+        and (values.get("support") == "scaled" or values.get("reward_scale") == "auto")
+    ):  # rewards of a few hundredths a step: a temperature of 1 would drown them (SimbaV2 starts at 0.01)
+        values["init_alpha"] = SCALED_INIT_ALPHA
+    if values.get("support") == "scaled":  # a fixed support in scaled units, unless the user sets one
+        g_max = values.get("reward_g_max", 5.0)
+        values.update({k: v for k, v in (("v_min", -g_max), ("v_max", g_max), ("num_atoms", 101)) if k not in user})
     if spec.critic == "categorical" and "v_min" not in PRESETS.get(values["env"], {}):
         # no hand-set support for this task: the automatic one, widened for unseen rewards (README "support")
         if not {"support", "v_min", "v_max"} & user.keys() and values.get("warmup_steps", 1) > 0:
@@ -368,6 +441,11 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
             values["support_reach"] = user.get("support_reach", AUTO_REACH)
     cfg = Config.from_dict(values)
     check_used(spec, cfg, user)
+    if cfg.reward_scale == "auto" and spec.critic == "categorical":
+        raise QbinsError(
+            f"reward_scale=auto is invalid for {spec.name}: a categorical critic scales its rewards with "
+            "support=scaled (which also fixes its atoms)"
+        )
     if cfg.env not in PRESETS:
         from qbins.envs import check_usable
 
@@ -377,6 +455,16 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
 
 
 PRESET_KEYS = ("steps", "warmup_steps", "eval_every")  # the per-task budget a task preset sets
+# How messages name a setting: "python" (keyword arguments, the default) or "cli" (``--set``; the CLI
+# sets it when it starts), so that a warning raised from the Python API speaks Python.
+SYNTAX = {"style": "python"}
+
+
+def how_to_set(keys) -> str:
+    """How the user changes ``keys``, in the syntax of what they are running."""
+    if SYNTAX["style"] == "cli":
+        return " ".join(f"--set {k}=N" for k in keys)
+    return "qbins.train(..., " + ", ".join(f"{k}=N" for k in keys) + ") or qbins.make_config(...)"
 
 
 def warn_guessed(cfg: Config, user: dict[str, Any]) -> None:
@@ -386,14 +474,15 @@ def warn_guessed(cfg: Config, user: dict[str, Any]) -> None:
     if not guessed:
         return
     values = ", ".join(f"{k}={getattr(cfg, k):,}" for k in guessed)
-    sets = " ".join(f"--set {k}=N" for k in guessed)
     warnings.warn(
-        f"{cfg.env} has no task preset: it trains with qbins's defaults {values} (change them with {sets})",
+        f"{cfg.env} has no task preset: it trains with qbins's defaults {values} (change them with "
+        f"{how_to_set(guessed)})",
         QbinsWarning,
         stacklevel=3,
     )
 
 
+SCALED_INIT_ALPHA = 0.01  # SAC's initial temperature where rewards are scaled (SimbaV2's temp_initial_value)
 AUTO_REACH = 4.0  # support_reach of the tasks without a hand-set support (see auto_support)
 
 
@@ -405,10 +494,11 @@ def check_used(spec, cfg: Config, user: dict[str, Any]) -> None:
         if key in ("agent", "env") or spec.uses(key, cfg) or value == config_defaults().get(key, object()):
             continue
         who = users_of(key)
-        if key == "support" and value == "auto":
+        if key == "support" and value in ("auto", "scaled"):
+            hint = "; scale a scalar critic's rewards with reward_scale=auto" if value == "scaled" else ""
             raise QbinsError(
-                f"support=auto is invalid for {spec.name}: only categorical critics have a support "
-                f"(agents {', '.join(who)})"
+                f"support={value} is invalid for {spec.name}: only categorical critics have a support "
+                f"(agents {', '.join(who)}){hint}"
             )
         why = f"used by {', '.join(who)}" if not spec.uses(key) else "switched off by this config's other settings"
         warnings.warn(f"{key}={value!r} is ignored by {spec.name} ({why})", QbinsWarning, stacklevel=3)

@@ -129,9 +129,12 @@ class CategoricalCritic(nn.Module):
     @torch.no_grad()
     def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Tensor:
         next_probs = self.probs(next_obs, next_act)  # (B, K)
-        if self.target_kind == "c51":
-            return cat.project(next_probs, reward, terminated, gamma, self.atoms, lower_bound)
-        y = _bound(_bootstrap(reward, terminated, gamma, (next_probs * self.atoms).sum(-1)), lower_bound)  # (B,)
+        if self.target_kind == "c51":  # the bonus shifts every atom of the next distribution
+            return cat.project(next_probs, reward, terminated, gamma, self.atoms, lower_bound, next_bonus)
+        next_value = (next_probs * self.atoms).sum(-1)  # (B,)
+        if next_bonus is not None:  # two-hot / HL-Gauss: added to the scalar target, as a scalar critic does
+            next_value = next_value + next_bonus
+        y = _bound(_bootstrap(reward, terminated, gamma, next_value), lower_bound)  # (B,)
         if self.target_kind == "two_hot":
             return cat.two_hot(y, self.atoms)
         return cat.hl_gauss(y, self.atoms, self.sigma_ratio * self.dz)
@@ -196,6 +199,8 @@ class GaussianCritic(nn.Module):
     @torch.no_grad()
     def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Any:
         mu, sigma = fuse(*self(next_obs, next_act), method=self.fusion)
+        if next_bonus is not None:  # shifts the fused mean; the spread is unchanged
+            mu = mu + next_bonus
         mu_t = _bound(_bootstrap(reward, terminated, gamma, mu), lower_bound)
         return mu_t, gamma * sigma  # sigma_T is not masked by done (as in the CTD4 code)
 

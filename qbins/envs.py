@@ -118,3 +118,10 @@ def check_usable(env_id: str) -> None:
 def dims(env: gym.Env) -> tuple[int, int]:
     """(observation size, action size) of a flat Box/Box env."""
     return int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+
+
+def time_limit(env_id: str) -> int | None:
+    """The time limit (``max_episode_steps``) ``gym.make(env_id)`` wraps the task in, or None."""
+    check_env_id(env_id)
+    spec = gym.spec(env_id.rpartition(":")[2] if env_id not in gym.registry else env_id)
+    return spec.max_episode_steps

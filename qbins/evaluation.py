@@ -66,11 +66,10 @@ def q_accuracy(agent, env, episodes: int, seed: int, gamma: float) -> dict[str, 
     s = torch.as_tensor(np.concatenate(states), device=agent.device)
     true = np.concatenate(returns)
     with torch.no_grad():
-        act = agent.actor(s)
-        pred = agent.critic.q_value(s, act).double().cpu().numpy()
+        q, probs = agent.policy_q(s)  # in the task's units, whatever the networks see
+        pred = q.double().cpu().numpy()
         out = {}
-        if hasattr(agent.critic, "atoms"):
-            probs = agent.critic.probs(s, act)
+        if probs is not None:
             out["q_edge_mass"] = float((probs[:, 0] + probs[:, -1]).mean())
     err = pred - true
     return {

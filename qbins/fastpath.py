@@ -142,16 +142,18 @@ def decide_precision(precision: str, device: str) -> tuple[str, str]:
 
 
 class ThreadShare:
-    """``threads=0`` (auto): this process's torch threads follow how many qbins trainers share the CPUs.
+    """``threads=0`` (auto): this process's torch threads follow how many qbins trainers share the CPUs
+    when the run starts.
 
     Each training process holds an exclusive ``flock`` on its own file in one per-user directory;
-    ``refresh`` (at the start and at every episode end) counts the files still locked and sets
-    ``torch.set_num_threads(max(1, cpus // trainers))``, ``cpus`` being the CPUs this process may
-    run on (``taskset`` respected, capped at torch's default). Alone, a run keeps every core; two
-    side by side each drop to half instead of spin-waiting on each other's threads (OpenMP
-    busy-waits between parallel regions: on a 2-core machine two 2-thread processes ran 3x slower
-    than two 1-thread ones). An explicit ``threads=N`` is never changed. Thread counts can change
-    float rounding in a matmul: for bit-reproducible runs set ``threads`` explicitly.
+    ``refresh`` (once, when the run starts) counts the files still locked and sets
+    ``torch.set_num_threads(max(1, cpus // trainers))``, ``cpus`` being the CPUs this process may run
+    on (``taskset`` respected, capped at torch's default). The count is kept for the run's life and
+    its resume: one that changed mid-run would change the matmuls' rounding and so the run's numbers;
+    it is in summary.json as ``torch_threads`` (pass it as ``threads=N`` to reproduce the run). A run
+    started alone keeps every core; two started side by side each take half instead of spin-waiting
+    on each other's threads (OpenMP busy-waits between parallel regions: on a 2-core machine two
+    2-thread processes ran 3x slower than two 1-thread ones). An explicit ``threads=N`` is kept.
     """
 
     def __init__(self, threads: int, directory: str | None = None):

@@ -31,12 +31,14 @@ SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy"})
 
 @dataclass(frozen=True)
 class AgentSpec:
+    """An agent is composed of a critic and an actor (``qbins.agents.build_agent``): any critic kind
+    with either actor, its defaults layered over qbins's (``qbins.config.resolve``)."""
+
     name: str
     paper: str
-    builder: str  # the family that builds it: classification, td3, ctd4 or sac (qbins.agents.BUILDERS)
     defaults: dict[str, Any] = field(default_factory=dict)
-    critic: str = "categorical"  # categorical, scalar or gaussian
-    actor: str = "deterministic"  # deterministic or sac
+    critic: str = "categorical"  # categorical, scalar or gaussian (qbins.agents.CRITICS)
+    actor: str = "deterministic"  # deterministic (TD3-style: delay, smoothing) or sac (squashed Gaussian, entropy)
 
     def uses(self, key: str, cfg: Any = None) -> bool:
         """Whether this agent reads config ``key`` (given ``cfg``, also the keys one setting switches off)."""
@@ -51,6 +53,7 @@ class AgentSpec:
                 "critic_init_value": cfg.critic_init != "neutral",
                 "support_reach": cfg.support != "auto",
                 "noise_clip": cfg.target_noise == 0,
+                "reward_g_max": cfg.support != "scaled" and cfg.reward_scale != "auto",
             }
             return not off.get(key, False)
         return True
@@ -64,39 +67,35 @@ def users_of(key: str) -> list[str]:
 _DELAYED = dict(policy_delay=2, target_noise=0.2, noise_clip=0.5)
 _SINGLE = dict(n_critics=1, policy_delay=1, target_noise=0.0)
 # The recommended classification agent: see README "Agents" and docs/critic-ablation.md.
-RECOMMENDED = dict(
-    target="hl_gauss", n_critics=2, twin_reduce="min", critic_init="neutral", layer_norm=True, **_DELAYED
-)
+_TWIN_HL_GAUSS = dict(target="hl_gauss", n_critics=2, twin_reduce="min", critic_init="neutral", layer_norm=True)
+RECOMMENDED = dict(**_TWIN_HL_GAUSS, **_DELAYED)
+_SAC = dict(policy_delay=1, target_noise=0.0)
 AGENTS: dict[str, AgentSpec] = {
-    "ce": AgentSpec("ce", "Kim 2025 (StopRegressing-CE)", "classification", dict(loss="ce", target="c51", **_SINGLE)),
-    "kl": AgentSpec("kl", "Kim 2025 (StopRegressing-KL)", "classification", dict(loss="kl", target="c51", **_SINGLE)),
+    "ce": AgentSpec("ce", "Kim 2025 (StopRegressing-CE)", dict(loss="ce", target="c51", **_SINGLE)),
+    "kl": AgentSpec("kl", "Kim 2025 (StopRegressing-KL)", dict(loss="kl", target="c51", **_SINGLE)),
     "hlgauss": AgentSpec(
-        "hlgauss",
-        "Farebrother et al. 2024 (Stop Regressing, HL-Gauss)",
-        "classification",
-        dict(loss="ce", target="hl_gauss", **_SINGLE),
+        "hlgauss", "Farebrother et al. 2024 (Stop Regressing, HL-Gauss)", dict(loss="ce", target="hl_gauss", **_SINGLE)
     ),
     "ce_plus": AgentSpec(
-        "ce_plus",
-        "qbins: HL-Gauss + twin min + smoothing + neutral start + LayerNorm",
-        "classification",
-        dict(loss="ce", **RECOMMENDED),
+        "ce_plus", "qbins: HL-Gauss + twin min + smoothing + neutral start + LayerNorm", dict(loss="ce", **RECOMMENDED)
     ),
-    "sac": AgentSpec(
-        "sac",
-        "Haarnoja et al. 2018 (SAC v2)",
-        "sac",
-        dict(n_critics=2, policy_delay=1, target_noise=0.0),
-        "scalar",
+    # SAC's actor over the recommended critic (as SimbaV2, XQC and BRC pair them): no delay, no smoothing
+    "sac_ce": AgentSpec(
+        "sac_ce",
+        "qbins: SAC actor + twin categorical critic (HL-Gauss, twin min, neutral start, LayerNorm)",
+        dict(
+            loss="ce", target="hl_gauss", n_critics=2, twin_reduce="min", critic_init="neutral", layer_norm=True, **_SAC
+        ),
+        "categorical",
         "sac",
     ),
-    "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", "td3", dict(n_critics=2, **_DELAYED), "scalar"),
-    "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", "ctd4", dict(n_critics=3, **_DELAYED), "gaussian"),
+    "sac": AgentSpec("sac", "Haarnoja et al. 2018 (SAC v2)", dict(n_critics=2, **_SAC), "scalar", "sac"),
+    "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", dict(n_critics=2, **_DELAYED), "scalar"),
+    "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", dict(n_critics=3, **_DELAYED), "gaussian"),
     # the CTD4 authors' own learning rates (actor 1e-4, critic 1e-3) instead of Table 2's 3e-4
     "ctd4_authors": AgentSpec(
         "ctd4_authors",
         "Valencia et al. 2024 (CTD4, authors' lrs)",
-        "ctd4",
         dict(n_critics=3, actor_lr=1e-4, critic_lr=1e-3, **_DELAYED),
         "gaussian",
     ),

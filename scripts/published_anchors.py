@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Build docs/references/mujoco-published.{csv,json}: other people's MuJoCo learning curves, with
+"""Build qbins/references/mujoco-published.{csv,json} (package data): other people's MuJoCo learning curves, with
 their provenance, for qbins's MuJoCo report to stand beside.
 
 Usage: scripts/published_anchors.py SIMBAV2_REPO TD3_REPO [OUT_DIR]
@@ -113,7 +113,7 @@ def random_scores(episodes: int = 10) -> dict:
 
 def main(argv: list[str]) -> int:
     simba, fujim = Path(argv[0]), Path(argv[1])
-    out = Path(argv[2]) if len(argv) > 2 else Path("docs/references")
+    out = Path(argv[2]) if len(argv) > 2 else Path("qbins/references")
     a, pa = simbav2(simba, _git(simba, "rev-parse", "HEAD").decode().strip())
     b, pb = td3(fujim, _git(fujim, "rev-parse", "HEAD").decode().strip())
     table = pd.concat([a, b], ignore_index=True).sort_values(["source", "algorithm", "task", "seed", "step"])

@@ -1,5 +1,6 @@
 """Shared test settings and command lines."""
 
+import math
 import signal
 import sys
 
@@ -54,3 +55,20 @@ def at_a_terminal() -> None:
 def in_the_background() -> None:
     """preexec_fn for a child started as a script's background job (``cmd &``): SIGINT ignored."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def random_batch(n: int, obs_dim: int = 3, act_dim: int = 1, seed: int = 0):
+    """A Batch of ``n`` random non-terminal transitions, actions in [-1, 1], no return-to-go bound."""
+    import torch
+
+    from qbins.buffer import Batch
+
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        torch.randn(n, obs_dim, generator=g),
+        torch.rand(n, act_dim, generator=g) * 2 - 1,
+        torch.randn(n, generator=g),
+        torch.randn(n, obs_dim, generator=g),
+        torch.zeros(n),
+        torch.full((n,), -math.inf),
+    )

@@ -48,7 +48,7 @@ def test_ce_and_kl_gradients_identical():
 def test_actor_loss_gives_critic_no_gradient(name):
     a = agent(name)
     b = batch()
-    if name == "sac":
+    if AGENTS[name].actor == "sac":
         act, logp = a.actor.sample(b.obs)
         loss = a.actor_loss(b.obs, act, logp, a.log_alpha.exp().detach())
     else:
@@ -63,7 +63,7 @@ def test_actor_loss_gives_critic_no_gradient(name):
 def test_critic_loss_gives_actor_no_gradient(name):
     a = agent(name)
     b = batch()
-    loss = a.critic_loss(b, torch.tensor(0.1))[0] if name == "sac" else a.critic_loss(b)[0]
+    loss = a.critic_loss(b, torch.tensor(0.1))[0] if AGENTS[name].actor == "sac" else a.critic_loss(b)[0]
     loss.backward()
     assert all(p.grad is None for p in a.actor.parameters())
     assert any(p.grad is not None for p in a.critic.parameters())
@@ -90,6 +90,7 @@ def test_pendulum_parameter_counts():
         "ctd4_authors": 403_974,
         "hlgauss": 80_179,
         "ce_plus": 2 * 80_179 + 2 * 2 * (256 + 256),  # twin critics, each with two LayerNorms (scale, shift)
+        "sac_ce": 2 * 80_179 + 2 * 2 * (256 + 256),  # the same critic as ce_plus
     }
     assert build_agent(qbins.make_config("ce", "Pendulum-v1"), OBS, ACT).params_actor() == 1_024 + 65_792 + 257
 

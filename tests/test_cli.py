@@ -93,5 +93,72 @@ def test_console_script_no_traceback(tmp_path):
     assert (
         p.returncode == 2
         and "Traceback" not in p.stderr
-        and "allowed ce, kl, hlgauss, ce_plus, sac, td3, ctd4" in p.stderr
+        and "allowed ce, kl, hlgauss, ce_plus, sac_ce, sac, td3, ctd4" in p.stderr
     )
+
+
+@pytest.mark.parametrize(
+    "text, value", [("20000", 20_000), ("20_000", 20_000), ("1e5", 100_000), ("100k", 100_000), ("1.5M", 1_500_000)]
+)
+def test_step_counts_accept_floats_and_suffixes(text, value):
+    from qbins.config import parse_count, parse_value
+
+    assert parse_count(text) == value and parse_value("steps", text) == value
+
+
+@pytest.mark.parametrize("text", ["1.5", "1.0001k", "ten", "", "inf", "1e400"])
+def test_step_counts_refuse_fractions_and_words(text, capsys):
+    from qbins.config import QbinsError, parse_value
+
+    with pytest.raises(QbinsError, match="expected an integer"):
+        parse_value("steps", text)
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--steps", text, "--dry-run"])
+    assert e.value.code == 2 and "is not a whole number of steps" in capsys.readouterr().err
+
+
+def test_cli_steps_suffix_reaches_every_command():
+    from qbins.bench import parse_variant
+    from qbins.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["train", "--steps", "1e5"]).steps == 100_000
+    assert p.parse_args(["study", "--steps", "100k"]).steps == 100_000
+    assert p.parse_args(["bench", "--steps", "2k"]).steps == 2_000
+    assert parse_variant("sac+updates_per_step=2") == ("sac", {"updates_per_step": 2})
+
+
+def test_train_ends_with_where_the_run_is_and_a_short_summary(tmp_path, capsys):
+    import qbins
+
+    out = tmp_path / "run"
+    assert main(["train", "--steps", "300", "--out", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(printed) == 4 and printed[0] == f"run: {out} (ce on Pendulum-v1, seed 1)"
+    assert f"test return: {summary['eval_return_mean']:.1f}" in printed[2] and printed[3].endswith("summary.json")
+    text = repr(qbins.load(out))
+    assert text.startswith("Run(ce on Pendulum-v1, seed 1, 300 steps, test return") and "\n" not in text
+    assert len(text) < 200
+
+
+def test_a_resumed_run_says_from_which_step(tmp_path, capsys, monkeypatch):
+    import torch
+
+    import qbins.training.loop as loop
+
+    out, real = tmp_path / "run", loop._update_step
+
+    def stop(active, members, population):  # the run dies after its step-200 checkpoint
+        if active[0].state.step == 250:
+            raise KeyboardInterrupt
+        real(active, members, population)
+
+    monkeypatch.setattr(loop, "_update_step", stop)
+    assert main(["train", "--out", str(out), *TINY, "--set", "checkpoint_every=100", "--set", "steps=400"]) != 0
+    monkeypatch.setattr(loop, "_update_step", real)
+    step = torch.load(out / "resume.pt", weights_only=True)["loop"]["step"]
+    assert step == 200
+    capsys.readouterr()
+    assert main(["train", "--resume", str(out)]) == 0
+    assert f"qbins: resuming {str(out)!r} from step 200" in capsys.readouterr().err

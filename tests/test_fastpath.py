@@ -1,5 +1,6 @@
 """compile=auto and the bf16 check: what they choose, why, and that a run records it."""
 
+import json
 import subprocess
 import sys
 
@@ -112,7 +113,7 @@ def test_cli_prints_why_eager_and_no_compile_flag(tmp_path):
     assert [line for line in p.stderr.splitlines() if line.startswith("qbins: eager update: ")]
     p = subprocess.run([*cmd[:5], str(tmp_path / "b"), *sets, "--no-compile"], capture_output=True, text=True)
     assert p.returncode == 0 and "eager update" not in p.stderr  # forced eager: nothing to explain
-    assert '"compile_reason": "compile=false"' in p.stdout
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["compile_reason"] == "compile=false"
 
 
 def test_bf16_falls_back_to_fp32_where_it_is_slower(monkeypatch):

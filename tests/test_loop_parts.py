@@ -127,7 +127,50 @@ def test_the_progress_line_marks_the_warm_up_and_leaves_compilation_out_of_its_r
         clock["compile"] += compiling
         bar.update(step, -1200.0 if step > 20 else None)
     lines = capsys.readouterr().err.strip().splitlines()
-    assert lines[0] == "ce/Pendulum-v1/seed1 step 20/100 2000 steps/s (warm-up) ETA 0s last_return n/a last_eval n/a"
+    # the warm-up's random actions give no ETA: it comes once learning has a rate of its own
+    assert lines[0] == (
+        "ce/Pendulum-v1/seed1 step 20/100 2000 steps/s (warm-up) ETA on the next line (learning starts) "
+        "last_return n/a last_eval n/a"
+    )
     # 20 steps in 12 s of which 10 s compiling: 10 steps/s, and the line says what compiling took
     assert lines[1].startswith("ce/Pendulum-v1/seed1 step 40/100 10 steps/s (compiling took 10.0 s) ETA 6s"), lines[1]
     assert lines[2].startswith("ce/Pendulum-v1/seed1 step 60/100 10 steps/s ETA 4s last_return -1200.0"), lines[2]
+
+
+def test_the_warm_up_gives_no_eta_and_the_learning_rate_starts_after_it(monkeypatch, capsys):
+    from qbins.training import recording
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(recording.time, "perf_counter", lambda: clock["t"])
+    bar = recording.Progress(300, "x", True, warmup=50)  # lines every 15 steps
+    for step in range(1, 91):
+        clock["t"] += 0.001 if step <= 50 else 1.0  # random actions 1 ms, learning steps 1 s
+        bar.update(step, None)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert "step 15/300 1000 steps/s (warm-up) ETA after the warm-up (it ends in 0s)" in lines[0]
+    # step 60: the interval since 45 held 5 warm-up steps, but the rate is timed from the warm-up's end
+    assert "step 60/300 1 steps/s ETA 4m00s" in lines[3], lines[3]
+
+
+def test_periodic_evaluation_seeds_never_meet_the_final_tests():
+    from qbins.training.episodes import eval_seed
+    from qbins.training.recording import Q_SEED_OFFSET, TEST_SEED_OFFSET
+
+    assert eval_seed(3, 5_000) == 3 + 10_000 + 5_000  # as before for every budget below 990,000 steps
+    assert eval_seed(3, 980_000) == 3 + 990_000
+    seeds = {eval_seed(3, s) for s in range(0, 3_000_001, 5_000)}
+    fixed = {3 + TEST_SEED_OFFSET} | {3 + Q_SEED_OFFSET + ep for ep in range(1_000)}
+    assert not seeds & fixed and len(seeds) == 601  # distinct, and never the test's or the Q episodes'
+
+
+def test_a_runs_thread_count_is_decided_once_when_it_starts(monkeypatch):
+    """threads=0: other trainers starting or stopping mid-run do not change this run's count."""
+    import qbins
+    from qbins import fastpath
+
+    calls = []
+    real = fastpath.ThreadShare.refresh
+    monkeypatch.setattr(fastpath.ThreadShare, "refresh", lambda self: calls.append(1) or real(self))
+    tiny = dict(steps=900, warmup_steps=100, hidden=(16, 16), batch_size=16, test_episodes=1, q_episodes=1)
+    run = qbins.train("ce", "Pendulum-v1", threads=0, eval_every=0, progress=False, **tiny)  # 4 episode ends
+    assert calls == [1] and run.summary["torch_threads"] >= 1

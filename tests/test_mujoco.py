@@ -26,10 +26,19 @@ def test_presets_resolve_for_every_mujoco_id(env):
     for agent in AGENTS:
         cfg = qbins.make_config(agent, env)
         assert (cfg.steps, cfg.warmup_steps, cfg.batch_size, cfg.gamma, cfg.tau) == (1_000_000, 5_000, 256, 0.99, 0.005)
-        assert cfg.actor_lr == cfg.critic_lr == 3e-4
+        own = AGENTS[agent].defaults  # an agent's own settings beat the preset (ctd4_authors' lrs)
+        assert (cfg.actor_lr, cfg.critic_lr) == (own.get("actor_lr", 3e-4), own.get("critic_lr", 3e-4))
         categorical = AGENTS[agent].critic == "categorical"
         assert (cfg.support, cfg.support_reach) == (("auto", 4.0) if categorical else ("fixed", 0.0))
     assert "v_min" not in PRESETS[env]  # no hand-set support
+
+
+def test_precedence_user_over_agent_over_preset_over_defaults():
+    cfg = qbins.make_config("ctd4_authors", "HalfCheetah-v4")
+    assert (cfg.actor_lr, cfg.critic_lr) == (1e-4, 1e-3)  # the agent's own, over the preset's 3e-4
+    assert cfg.steps == 1_000_000 and cfg.warmup_steps == 5_000  # the preset's, over qbins's defaults
+    assert qbins.make_config("ctd4_authors", "HalfCheetah-v4", critic_lr=5e-4).critic_lr == 5e-4  # the user's
+    assert qbins.make_config("ce", "Pendulum-v1").gamma == 0.99  # qbins's default where no layer sets it
 
 
 @pytest.mark.parametrize("agent", list(AGENTS))

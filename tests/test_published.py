@@ -222,3 +222,46 @@ def test_the_sb3_reference_trains_and_tests_as_the_mujoco_study_does():
     for key in ("steps", "warmup_steps", "eval_every", "batch_size", "gamma", "tau", "actor_lr"):
         assert s[key] == getattr(cfg, key), key
     assert (s["lr"], s["hidden"]) == (cfg.critic_lr, list(cfg.hidden))
+
+
+def test_the_published_curves_are_package_data():
+    from importlib.resources import files
+
+    from qbins.analysis.published import DEFAULT_DIR, load_published
+
+    here = files("qbins") / "references"
+    assert (here / "mujoco-published.csv").is_file() and (here / "mujoco-published.json").is_file()
+    assert DEFAULT_DIR.parent.name == "qbins"  # inside the package, not the source checkout's docs/
+    table, prov = load_published()
+    assert len(table) > 1000 and prov
+
+
+@pytest.mark.slow
+def test_compare_works_from_a_wheel(tmp_path):
+    """Built as a wheel (a non-editable install), qbins still finds the published curves."""
+    import subprocess
+    import sys
+    import zipfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", str(root), "--no-deps", "-q", "-w", str(tmp_path)], check=True
+    )
+    [wheel] = tmp_path.glob("qbins-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "qbins/references/mujoco-published.csv" in names and "qbins/references/mujoco-published.json" in names
+    zipfile.ZipFile(wheel).extractall(tmp_path / "site")
+    code = (
+        "from qbins.analysis.published import DEFAULT_DIR, load_published\n"
+        "t, p = load_published()\nprint(str(DEFAULT_DIR), len(t))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
+    ).stdout.split()
+    assert out[0].startswith(str(tmp_path / "site")) and int(out[1]) > 1000

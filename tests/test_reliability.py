@@ -330,8 +330,9 @@ TIMING |= {"load_avg", "runnable_avg", "load_samples"}  # the machine's load whi
 TIMING |= {"qbins_version"}  # names the checkout's HEAD, which a commit beside the test can move between runs
 
 
-def _killed_and_resumed(tmp_path, agent, compile_):
+def _killed_and_resumed(tmp_path, agent, compile_, extra=None):
     sets = {**TINY_RUN, "steps": 1400, "checkpoint_every": 300, "threads": 1, "compile": compile_, "eval_every": 400}
+    sets |= extra or {}
     ref = tmp_path / "ref"
     assert cli("train", "--agent", agent, "--out", ref, *cli_sets(sets)).returncode == 0
     run = tmp_path / "run"
@@ -367,6 +368,15 @@ def _assert_identical(ref, run):
 @pytest.mark.parametrize("agent", ["ce", "sac"])
 def test_sigkilled_run_resumes_bit_identical(tmp_path, agent):
     _assert_identical(*_killed_and_resumed(tmp_path, agent, False))
+
+
+def test_sigkilled_run_with_obs_norm_and_reward_scale_resumes_bit_identical(tmp_path):
+    """The running observation and return statistics go into resume.pt: the resumed run equals the whole one."""
+    extra = {"obs_norm": True, "support": "scaled", "updates_per_step": 2}
+    ref, run = _killed_and_resumed(tmp_path, "sac_ce", False, extra)
+    _assert_identical(ref, run)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert ckpt["extra_state"]["reward_stats"]["stats"]["count"] == 1400 and "obs_mean" in ckpt["state_dict"]
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ import pytest
 from scipy import stats as sps
 
 from qbins.analysis import report, stats
-from qbins.analysis.claims import NM
+from qbins.analysis.claims import CLAIMS, NM, best
 from qbins.analysis.load import load_study
 from qbins.analysis.report import claims, group_ce_kl, make_report
 from qbins.config import resolve
@@ -382,13 +382,20 @@ def test_times_are_compared_only_between_runs_timed_in_like_conditions():
             "precision_used": "fp32",
             "population_size": 1,
             "qbins_version": "0.1.0+abc",
+            "torch_version": "2.13.0+cpu",
+            "device": "cpu",
             "load_avg": 1.1,
             "update_steps": 3000,
             "s_per_step": [1.0, 1.0, 1.0, 100.0, 100.0, 2.0, 2.0, 2.0],
         }
     )
     timing = lambda r: SimpleNamespace(runs=r, studies=("timing",))  # noqa: E731
-    assert timing_group(runs).iloc[0] == "X [avx2], compiled, 1 thread(s), fp32, population 1, qbins 0.1.0+abc, quiet"
+    want = "X [avx2], cpu, compiled, 1 thread(s), fp32, population 1, torch 2.13.0+cpu, qbins 0.1.0+abc, quiet"
+    assert timing_group(runs).iloc[0] == want
+    # another device or another torch is another group
+    other = runs.assign(device=["cuda:0"] + ["cpu"] * 7, torch_version=["2.13.0+cpu"] * 7 + ["2.14.1"])
+    groups = timing_group(other)
+    assert groups.nunique() == 4 and "cuda:0" in groups.iloc[0] and "torch 2.14.1" in groups.iloc[7]
     row = evaluate(timing(runs), [claim]).iloc[0]
     assert row.measured == "Pendulum-v1: 50.0% less" and row.verdict == "reproduced"
     assert row.note.startswith("Pendulum-v1: 2 run(s) timed in other conditions than the compared ones (X [avx2]")
@@ -475,7 +482,12 @@ def test_range_claims_need_their_ci_inside_the_range():
     from qbins.analysis.claims import range_verdict
 
     assert range_verdict(61.5, 62.8, 40, 60) == "larger than claimed"  # a 62% measurement against 40-60%
-    assert range_verdict(55.0, 62.0, 40, 60) == "reproduced"  # consistent with the range
+    assert range_verdict(45.0, 58.0, 40, 60) == "reproduced"  # the CI inside the range
+    assert range_verdict(40.0, 60.0, 40, 60) == "reproduced"  # on its edges
+    # a CI that overlaps the range but reaches past it says which side, and a wider CI never passes
+    assert range_verdict(55.0, 62.0, 40, 60) == "inconclusive (the CI reaches above the range)"
+    assert range_verdict(35.0, 50.0, 40, 60) == "inconclusive (the CI reaches below the range)"
+    assert range_verdict(-66.2, 77.2, 40, 60) == "inconclusive (the CI reaches below and above the range)"
     assert range_verdict(30.0, 38.0, 40, 60) == "smaller than claimed"
     assert range_verdict(-5.0, 10.0, 40, 60) == "not reproduced"  # the other direction is possible
     assert range_verdict(59.99999, 60.00001, 40, 60) == "reproduced"  # judged at the shown 0.1%
@@ -493,12 +505,19 @@ def test_percent_phrasing_never_says_negative_less():
 def test_best_on_task_is_decided_among_the_papers_methods(tmp_path):
     fabricate(tmp_path, ["ce", "sac", "ctd4", "ce_plus"])  # ce_plus (-100) beats ce (-150): not the paper's
     c = claims(load_study(tmp_path)).set_index("claim")
-    from qbins.analysis.claims import CLAIMS, best
 
     winner = best(load_study(tmp_path), "Pendulum-v1", ("kl",))
     assert winner[1] == "reproduced" and winner[0].startswith("best of the paper's methods: ce")
     assert "not the paper's: ce_plus -10" in winner[0]
-    assert any(cl.rule == "best" for cl in CLAIMS) and len(c)
+    best_rows = [cl.text for cl in CLAIMS if cl.rule == "best"]
+    # the study holds Pendulum only: the claims about the best agent on other tasks are not judged
+    assert best_rows and all(c.loc[name].verdict == "not measurable at this scale" for name in best_rows)
+
+
+def test_best_on_task_without_the_claimed_winner_is_not_measurable(tmp_path):
+    fabricate(tmp_path, ["sac", "ctd4"])  # the paper's winner (kl, judged on ce) never ran
+    verdict = best(load_study(tmp_path), "Pendulum-v1", ("kl",))
+    assert verdict[1] == "not measurable at this scale" and "kl did not run on Pendulum-v1" in verdict[3]
 
 
 def test_a_smoke_scale_study_judges_no_claim_about_learning(tmp_path):
@@ -549,3 +568,49 @@ def test_a_range_claim_over_tasks_takes_the_tasks_common_direction():
     assert evaluate(study({"A": 0.5, "B": 0.7}), [claim]).verdict[0] == "smaller than claimed"  # 50%, 30%
     assert evaluate(study({"A": 0.3, "B": 0.7}), [claim]).verdict[0] == "not reproduced"  # 70%, 30%
     assert evaluate(study({"A": 0.5, "B": 0.45}), [claim]).verdict[0] == "reproduced"
+
+
+def test_a_significant_result_the_other_way_round_is_said_and_power_is_the_designs(tmp_path):
+    from qbins.analysis.claims import significant
+
+    fabricate(tmp_path, ["ce", "sac", "ce_plus"])  # sac (-300) is well below ce (-150) on all 6 seeds
+    study = load_study(tmp_path)
+    _, verdict, _, note = significant(study, "sac", "ce", "Pendulum-v1")  # the claim: sac above ce
+    assert verdict == "not reproduced"
+    assert "significant in the opposite direction: ce ahead of sac" in note and "underpowered" not in note
+    _, verdict, _, note = significant(study, "ce", "sac", "Pendulum-v1")
+    assert verdict == "reproduced" and "opposite" not in note
+
+
+def test_q_mae_claim_is_judged_among_the_papers_baselines_with_a_ci():
+    from types import SimpleNamespace
+
+    from qbins.analysis.claims import q_mae_vs_best
+
+    def study(ce, sac, td3):
+        rows = [
+            dict(label=lab, env="Pendulum-v1", seed=i, q_mae=v)
+            for lab, vs in (("ce", ce), ("sac", sac), ("td3", td3))
+            for i, v in enumerate(vs)
+        ]
+        return SimpleNamespace(runs=pd.DataFrame(rows))
+
+    # ce ~10% below sac, tightly: reproduced; td3's lower MAE is not a paper baseline and does not count
+    text, verdict, _, note = q_mae_vs_best(
+        study([9.0, 9.1, 8.9], [10.0, 10.1, 9.9], [1.0, 1.0, 1.0]), "kl", "Pendulum-v1", ("sac", "ctd4"), 7.5, 12.5
+    )
+    assert verdict == "reproduced" and "best of the paper's baselines, sac 10.0" in text and "95% CI" in text
+    # a 5% reduction is not "~10%" when its CI sits below the range
+    _, verdict, _, _ = q_mae_vs_best(
+        study([9.5, 9.5, 9.5], [10.0, 10.0, 10.0], [1.0] * 3), "ce", "Pendulum-v1", ("sac",), 7.5, 12.5
+    )
+    assert verdict == "smaller than claimed"
+    _, verdict, _, _ = q_mae_vs_best(
+        study([9.5, 9.6, 9.4], [10.0, 10.1, 9.9], [1.0] * 3), "ce", "Pendulum-v1", ("sac",), 7.5, 12.5
+    )
+    assert verdict != "reproduced"
+    # a wide CI never passes
+    _, verdict, _, _ = q_mae_vs_best(
+        study([2.0, 9.0, 16.0], [10.0, 10.0, 10.0], [1.0] * 3), "ce", "Pendulum-v1", ("sac",), 7.5, 12.5
+    )
+    assert verdict.startswith("inconclusive")

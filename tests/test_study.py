@@ -204,6 +204,9 @@ class StubAgent:
     def act(self, obs, deterministic=True):
         return np.zeros(1, np.float32)
 
+    def policy_q(self, s):  # Q(s, pi(s)) in the task's units (``Agent.policy_q``), no distribution
+        return self.critic.q_value(s, self.actor(s)), None
+
 
 def test_q_accuracy_on_constant_reward_task():
     gamma = 0.9

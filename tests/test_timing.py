@@ -82,3 +82,35 @@ def test_compiled_updates_are_cached_in_a_documented_directory(monkeypatch, tmp_
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))  # the user's own wins
     fastpath.decide_compile(True, "cpu", 10)
     assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "mine")
+
+
+def test_a_populations_episode_time_is_divided_once_on_the_way_to_the_claims(monkeypatch):
+    """make_report derives the per-run measures, then its claims() did again: S squared."""
+    from pathlib import Path
+
+    import pandas as pd
+    import pytest
+
+    from qbins.analysis import report
+    from qbins.analysis.load import Study
+    from qbins.analysis.tables import add_derived
+
+    runs = pd.DataFrame(
+        dict(
+            env=["E"],
+            label=["ce"],
+            seed=[1],
+            population_size=[2],
+            learn_steps_per_s=[50.0],
+            train_time_per_episode_s=[3.388],
+        )
+    )
+    metrics = pd.DataFrame(columns=["env", "label", "seed", "split", "step", "episode", "metric", "value"])
+    study = add_derived(Study(Path("."), runs, pd.DataFrame(), metrics, pd.DataFrame()))
+    assert study.runs.train_time_per_episode_s.iloc[0] == pytest.approx(1.694)
+    assert study.runs.s_per_step.iloc[0] == pytest.approx(0.01)
+    seen = {}
+    monkeypatch.setattr(report.claims_mod, "evaluate", lambda s, **kw: seen.setdefault("runs", s.runs))
+    report.claims(study)  # as make_report calls it, on the derived study
+    assert seen["runs"].train_time_per_episode_s.iloc[0] == pytest.approx(1.694)
+    assert seen["runs"].s_per_step.iloc[0] == pytest.approx(0.01)

@@ -10,6 +10,7 @@ import sys
 import warnings
 
 import pytest
+import torch
 
 import qbins
 from qbins import io
@@ -107,10 +108,18 @@ def test_a_task_without_a_preset_says_which_budget_it_guessed():
     import tests.faulty_envs  # noqa: F401
 
     guess = r"CustomPendulum-v0 has no task preset: it trains with qbins's defaults steps=20,000, warmup_steps="
-    with pytest.warns(QbinsWarning, match=guess + r".*\(change them with --set steps=N --set warmup_steps=N"):
+    # from Python the warning speaks Python ...
+    with pytest.warns(
+        QbinsWarning, match=guess + r".*\(change them with qbins\.train\(\.\.\., steps=N, warmup_steps=N"
+    ):
         qbins.make_config("sac", "tests.faulty_envs:CustomPendulum-v0")
-    with pytest.warns(QbinsWarning, match=r"defaults eval_every=[\d,]+ \(change them with --set eval_every=N\)"):
+    with pytest.warns(
+        QbinsWarning, match=r"defaults eval_every=[\d,]+ \(change them with qbins\.train\(\.\.\., eval_every=N\)"
+    ):
         qbins.make_config("ce", "tests.faulty_envs:CustomPendulum-v0", steps=500, warmup_steps=100)
+    # ... and from the command line, the CLI's syntax
+    p = _cli("train", "--env", "tests.faulty_envs:CustomPendulum-v0", "--steps", "0", "--dry-run")
+    assert "(change them with --set warmup_steps=N --set eval_every=N)" in p.stderr, p.stderr
     with warnings.catch_warnings():
         warnings.simplefilter("error", QbinsWarning)  # nothing guessed, nothing said; a preset's task says nothing
         qbins.make_config("ce", "tests.faulty_envs:CustomPendulum-v0", steps=500, warmup_steps=100, eval_every=0)
@@ -307,3 +316,25 @@ def test_a_task_without_a_preset_learns_with_the_default_automatic_support():
     run = qbins.train("ce_plus", "tests.faulty_envs:CustomPendulum-v0", seed=1, steps=10_000, test_episodes=20)
     assert run.config.support == "auto" and float(run.agent.critic.atoms[-1]) > 1_000  # widened by the reach
     assert run.summary["eval_return_mean"] >= -250, run.summary  # measured: -134.4 (seed 1, 20 test episodes)
+
+
+@pytest.mark.parametrize("kind", ["object", "junk", "truncated"])
+def test_a_bad_checkpoints_error_is_whole_and_gives_no_unsafe_advice(tmp_path, kind):
+    from qbins.training.state import load_torch
+
+    path = tmp_path / "checkpoint.pt"
+    if kind == "object":
+        torch.save({"a": QbinsWarning("x")}, path)  # a pickled object of a class: refused, never run
+    elif kind == "junk":
+        path.write_bytes(os.urandom(300))
+    else:
+        torch.save({"a": torch.ones(3)}, path)
+        path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(QbinsError) as e:
+        load_torch(path)
+    msg = str(e.value)
+    assert msg.startswith(f"cannot load {str(path)!r}: not a valid qbins checkpoint (") and msg.endswith(")")
+    assert "weights_only" not in msg and "safe_globals" not in msg and "trust" not in msg and "\n" not in msg
+    assert "\x1b" not in msg
+    if kind == "object":
+        assert "qbins.errors.QbinsWarning" in msg

@@ -1,4 +1,5 @@
-"""Building agents: the builder of each family (classification, td3, ctd4, sac) and ``build_agent``.
+"""Building agents: a critic component (categorical, scalar, Gaussian) under an actor family's update
+rule (deterministic with delay and smoothing, or SAC's squashed Gaussian with entropy tuning).
 
 The registry itself (names, defaults, which keys each agent reads) is data in ``qbins.registry``."""
 
@@ -24,10 +25,8 @@ from qbins.registry import (  # noqa: F401  (re-exported: the registry's public 
     users_of,
 )
 
-BUILDERS = {}  # filled below: builder family -> function (cfg, obs_dim, act_dim) -> Agent
 
-
-def _classification(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
+def _categorical(cfg: Config, obs_dim: int, act_dim: int) -> CategoricalCritic:
     critic = CategoricalCritic(
         obs_dim,
         act_dim,
@@ -44,25 +43,22 @@ def _classification(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
     )
     if cfg.critic_init == "neutral":
         critic.init_neutral(cfg.critic_init_value)
-    return DeterministicAgent(cfg, obs_dim, act_dim, critic)
+    return critic
 
 
-def _td3(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, "first", cfg.layer_norm)
-    return DeterministicAgent(cfg, obs_dim, act_dim, critic)
+def _scalar(cfg: Config, obs_dim: int, act_dim: int) -> ScalarCritic:
+    # the actor maximises Q_1 behind a deterministic actor (TD3), min_j Q_j behind SAC's
+    reduce = "first" if get_agent_spec(cfg.agent).actor == "deterministic" else "min"
+    return ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, reduce, cfg.layer_norm)
 
 
-def _ctd4(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    critic = GaussianCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, cfg.fusion, layer_norm=cfg.layer_norm)
-    return DeterministicAgent(cfg, obs_dim, act_dim, critic)
+def _gaussian(cfg: Config, obs_dim: int, act_dim: int) -> GaussianCritic:
+    return GaussianCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, cfg.fusion, layer_norm=cfg.layer_norm)
 
 
-def _sac(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, "min", cfg.layer_norm)
-    return SACAgent(cfg, obs_dim, act_dim, critic)
-
-
-BUILDERS.update(classification=_classification, td3=_td3, ctd4=_ctd4, sac=_sac)
+# An agent is an actor family's update rule over a critic component: any pair composes.
+CRITICS = {"categorical": _categorical, "scalar": _scalar, "gaussian": _gaussian}
+ACTORS: dict[str, type[Agent]] = {"deterministic": DeterministicAgent, "sac": SACAgent}
 
 
 def build_agent(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
@@ -71,7 +67,9 @@ def build_agent(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
     ``compile=true`` compiles its update here; ``compile=auto`` is resolved by the training loop,
     which knows the run's length (``qbins.fastpath.decide_compile``). ``precision=bf16`` falls
     back to fp32, with a warning, where bf16 matmuls are slower than fp32 ones."""
-    agent = BUILDERS[get_agent_spec(cfg.agent).builder](cfg, obs_dim, act_dim).to(cfg.device)
+    spec = get_agent_spec(cfg.agent)
+    critic = CRITICS[spec.critic](cfg, obs_dim, act_dim)
+    agent = ACTORS[spec.actor](cfg, obs_dim, act_dim, critic).to(cfg.device)
     agent.precision, agent.precision_reason = decide_precision(cfg.precision, cfg.device)
     if agent.precision != cfg.precision:
         warnings.warn(agent.precision_reason, stacklevel=2)

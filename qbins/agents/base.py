@@ -7,8 +7,9 @@ import torch
 from torch import Tensor, nn
 
 from qbins.buffer import Batch
-from qbins.config import Config
+from qbins.config import Config, scales_rewards
 from qbins.nets import count_params
+from qbins.normalise import ObsNormaliser, RewardScaler
 
 
 def adam(params, lr: float) -> torch.optim.Adam:
@@ -42,6 +43,15 @@ class Agent(nn.Module):
         self.n_updates = 0
         self._device: torch.device | None = None  # cached: ``act`` asks at every env step
         self.precision, self.precision_reason = cfg.precision, f"precision={cfg.precision}"  # set by build_agent
+        # The field's cheap ingredients (qbins.normalise): the networks see normalised observations and
+        # rewards divided by ``value_scale``; buffers only where switched on (older checkpoints load as before).
+        self.obs_normaliser = ObsNormaliser(obs_dim) if cfg.obs_norm else None
+        self.reward_scaler = RewardScaler(cfg.gamma, cfg.reward_g_max) if scales_rewards(cfg) else None
+        if self.obs_normaliser is not None:
+            self.register_buffer("obs_mean", torch.zeros(obs_dim))
+            self.register_buffer("obs_std", torch.ones(obs_dim))
+        if self.reward_scaler is not None:
+            self.register_buffer("value_scale", torch.ones(()))
 
     @property
     def device(self) -> torch.device:
@@ -59,9 +69,67 @@ class Agent(nn.Module):
     def params_critic(self) -> int:
         return count_params(self.critic)
 
+    @torch.no_grad()
     def set_support(self, v_min: float, v_max: float) -> None:
         """Move a categorical critic's atoms (online and target): the automatic support."""
-        raise NotImplementedError(f"{type(self).__name__} has no categorical support")
+        if not hasattr(self.critic, "set_support"):
+            raise NotImplementedError(f"{type(self.critic).__name__} has no categorical support")
+        self.critic.set_support(v_min, v_max)
+        if self.cfg.critic_init == "neutral":  # re-centre the (still untrained) output on the new atoms
+            self.critic.init_neutral(self.cfg.critic_init_value, shrink=False)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+
+    def lower_bound(self, batch: Batch) -> Tensor | None:
+        """The TD target's lower bound for ``batch`` ('vmin': a categorical critic's lowest atom)."""
+        atoms = getattr(self.critic_target, "atoms", None)
+        return lower_bound_tensor(self.cfg, batch, None if atoms is None else atoms[0])
+
+    # --- observation normalisation and reward scale ---------------------------------------------
+    def observe(self, obs) -> None:
+        """Add an observation the agent is about to act on in training to the running statistics."""
+        if self.obs_normaliser is not None:
+            self.obs_normaliser.update(obs)
+            mean, std = self.obs_normaliser.mean_std()
+            self.obs_mean.copy_(torch.from_numpy(mean))
+            self.obs_std.copy_(torch.from_numpy(std))
+
+    def observe_reward(self, reward: float, episode_ended: bool) -> None:
+        """Add a collected reward to the reward scale's running return statistics."""
+        if self.reward_scaler is not None:
+            self.reward_scaler.update(reward, episode_ended)
+
+    def norm_obs(self, obs: Tensor) -> Tensor:
+        """Observations as the networks see them (normalised with ``obs_norm``, else unchanged)."""
+        return obs if self.obs_normaliser is None else (obs - self.obs_mean) / self.obs_std
+
+    def prepare(self, batch: Batch) -> Batch:
+        """A sampled batch (raw, as the buffer stores it) as the networks see it: observations
+        normalised and rewards and return-to-go bounds divided by the scale of the moment."""
+        if self.obs_normaliser is not None:
+            batch = batch._replace(obs=self.norm_obs(batch.obs), next_obs=self.norm_obs(batch.next_obs))
+        if self.reward_scaler is not None:
+            self.value_scale.fill_(self.reward_scaler.scale)
+            batch = batch._replace(
+                reward=batch.reward / self.value_scale, return_to_go=batch.return_to_go / self.value_scale
+            )
+        return batch
+
+    def task_units(self, metrics: dict[str, Tensor]) -> dict[str, Tensor]:
+        """An update's Q metrics back in the task's units (losses stay as the networks see them)."""
+        if self.reward_scaler is None:
+            return metrics
+        return {k: v * self.value_scale if k in ("q_mean", "target_q_mean") else v for k, v in metrics.items()}
+
+    @torch.no_grad()
+    def policy_q(self, obs: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Q(s, pi(s)) of the deterministic policy in the task's units, (B,), and a categorical
+        critic's distribution there, (B, K) (None for other critics)."""
+        x = self.norm_obs(obs)
+        act = self.actor(x)
+        q = self.critic.q_value(x, act)
+        if self.reward_scaler is not None:
+            q = q * self.value_scale
+        return q, (self.critic.probs(x, act) if hasattr(self.critic, "atoms") else None)
 
     def reset_noise(self) -> None:
         """Called at the start of every training episode."""
@@ -76,7 +144,7 @@ class Agent(nn.Module):
         With ``precision="bf16"`` the matmuls run under bfloat16 autocast (parameters, gradients
         and Adam stay float32)."""
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            return self._update(batch)
+            return self.task_units(self._update(batch))
 
     def _update(self, batch: Batch) -> dict[str, Tensor]:
         raise NotImplementedError
@@ -90,13 +158,22 @@ class Agent(nn.Module):
             x = x.to(self.device)
         single = x.dim() == 1
         x = x.reshape(1, -1) if single else x
+        if self.obs_normaliser is not None:
+            x = self.norm_obs(x)
         a = self.actor.forward(x) if deterministic else self.explore(x)  # no module hooks on the acting path
         a = a.numpy() if on_cpu else a.cpu().numpy()
         return a[0] if single else a
 
     def extra_state(self) -> dict:
-        """Optimizer states etc., saved in checkpoints."""
-        return {"n_updates": self.n_updates}
+        """Optimizer states, the running statistics etc., saved in checkpoints."""
+        out: dict = {"n_updates": self.n_updates}
+        for key, stats in (("obs_stats", self.obs_normaliser), ("reward_stats", self.reward_scaler)):
+            if stats is not None:
+                out[key] = stats.state_dict()
+        return out
 
     def load_extra_state(self, state: dict) -> None:
         self.n_updates = state.get("n_updates", 0)
+        for key, stats in (("obs_stats", self.obs_normaliser), ("reward_stats", self.reward_scaler)):
+            if stats is not None and key in state:
+                stats.load_state_dict(state[key])

@@ -160,7 +160,7 @@ def deterministic_step(L: Layout, tau: float, T, obs, act, reward, next_obs, ter
 
 
 def sac_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, rtg, eps_pi, eps_next, do_actor=True):
-    """One update of a ``SACAgent`` on ``T``, in SB3's order: temperature, critics, actor, Polyak."""
+    """One update of a ``SACAgent`` on ``T``: temperature, critics, actor, Polyak (the new temperature used)."""
     a = L.agent
     with torch.no_grad():
         log_prob = L.call(T, "actor.sample", obs, eps_pi)[1]

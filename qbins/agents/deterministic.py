@@ -21,7 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from qbins.actors import DeterministicActor
-from qbins.agents.base import Agent, adam, lower_bound_tensor
+from qbins.agents.base import Agent, adam
 from qbins.buffer import Batch
 from qbins.config import Config
 from qbins.functional.polyak import polyak_update
@@ -57,15 +57,6 @@ class DeterministicAgent(Agent):
         self.ou_state.zero_()
 
     @torch.no_grad()
-    def set_support(self, v_min: float, v_max: float) -> None:
-        if not hasattr(self.critic, "set_support"):
-            return super().set_support(v_min, v_max)
-        self.critic.set_support(v_min, v_max)
-        if self.cfg.critic_init == "neutral":  # re-centre the (still untrained) output on the new atoms
-            self.critic.init_neutral(self.cfg.critic_init_value, shrink=False)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-
-    @torch.no_grad()
     def explore(self, obs: Tensor) -> Tensor:
         a = self.actor.forward(obs)
         sigma = self.cfg.exploration_noise
@@ -87,8 +78,7 @@ class DeterministicAgent(Agent):
         next_act = self.actor_target(batch.next_obs)
         if cfg.target_noise > 0:
             next_act = (next_act + (noise * cfg.target_noise).clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(-1.0, 1.0)
-        atoms = getattr(self.critic_target, "atoms", None)
-        bound = lower_bound_tensor(cfg, batch, None if atoms is None else atoms[0])
+        bound = self.lower_bound(batch)
         return self.critic_target.target(batch.next_obs, next_act, batch.reward, batch.terminated, cfg.gamma, bound)
 
     def critic_loss(self, batch: Batch, noise: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
@@ -105,12 +95,15 @@ class DeterministicAgent(Agent):
             self.critic.requires_grad_(True)
 
     def update_inputs(self, batch: Batch) -> tuple[tuple[Tensor, ...], bool]:
-        """Count the update and draw its randomness: ``((*batch, noise), do_actor)``."""
+        """Count the update, prepare the batch (``Agent.prepare``) and draw its randomness:
+        ``((*batch, noise), do_actor)``."""
         self.n_updates += 1
+        batch = self.prepare(batch)
         return (*batch, self._noise(batch)), self.n_updates % self.cfg.policy_delay == 0
 
     def _update(self, batch: Batch) -> dict[str, Tensor]:
-        (*_, noise), do_actor = self.update_inputs(batch)
+        (*fields, noise), do_actor = self.update_inputs(batch)
+        batch = Batch(*fields)
         if self.compiled is not None:
             return self.compiled(batch, noise, do_actor)
         loss, metrics = self.critic_loss(batch, noise)

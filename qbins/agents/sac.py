@@ -1,5 +1,7 @@
-"""SAC v2 (Haarnoja et al. 2018b) with automatic entropy temperature, SB3's update order.
+"""SAC v2 (Haarnoja et al. 2018b) with automatic entropy temperature.
 
+Order: temperature, critics, actor, Polyak (as SB3), except that the critic and actor steps use the
+temperature after its step (SB3 uses the value from before it; kept so committed studies reproduce).
 alpha step: J(alpha) = -E[log alpha (log pi(a|s) + H_target)], H_target = -|A|;
 critic step: y = r + gamma (1 - d) (min_j Q_target_j(s', a') - alpha log pi(a'|s')), a' ~ pi(s');
 actor step: J(pi) = E[alpha log pi(a|s) - min_j Q_j(s, a)], a ~ pi(s) reparameterised.
@@ -13,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from qbins.actors import SquashedGaussianActor
-from qbins.agents.base import Agent, adam, lower_bound_tensor
+from qbins.agents.base import Agent, adam
 from qbins.agents.deterministic import frozen_copy
 from qbins.buffer import Batch
 from qbins.config import Config
@@ -42,7 +44,7 @@ class SACAgent(Agent):
 
     def _target(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None) -> Tensor:
         next_act, next_log_prob = self.actor.sample(batch.next_obs, eps_next)
-        bound = lower_bound_tensor(self.cfg, batch)
+        bound = self.lower_bound(batch)
         return self.critic_target.target(
             batch.next_obs,
             next_act,
@@ -73,12 +75,15 @@ class SACAgent(Agent):
         self.compiled = CompiledSACUpdate(self, compile=compile)
 
     def update_inputs(self, batch: Batch) -> tuple[tuple[Tensor, ...], bool]:
-        """Count the update and draw its randomness: ``((*batch, eps_pi, eps_next), True)``."""
+        """Count the update, prepare the batch (``Agent.prepare``) and draw its randomness:
+        ``((*batch, eps_pi, eps_next), True)``."""
         self.n_updates += 1
+        batch = self.prepare(batch)
         return (*batch, torch.randn_like(batch.act), torch.randn_like(batch.act)), True
 
     def _update(self, batch: Batch) -> dict[str, Tensor]:
-        (*_, eps_pi, eps_next), _ = self.update_inputs(batch)
+        (*fields, eps_pi, eps_next), _ = self.update_inputs(batch)
+        batch = Batch(*fields)
         if self.compiled is not None:
             return self.compiled(batch, eps_pi, eps_next)
         act, log_prob = self.actor.sample(batch.obs, eps_pi)

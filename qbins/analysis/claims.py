@@ -30,10 +30,12 @@ from qbins.analysis.timing import BUSY_LOAD, machine, machine_state, timing_grou
 NM = "not measurable at this scale"
 LARGER, SMALLER = "larger than claimed", "smaller than claimed"
 MACHINE = "not comparable (machine-dependent)"
+INCONCLUSIVE = "inconclusive"
 RANGE_RULE = (
-    "a range claim is reproduced when the 95% CI over seeds of the measured value overlaps the claimed range; "
-    "entirely beyond it in the claimed direction: 'larger than claimed'; entirely short of it but in the claimed "
-    "direction: 'smaller than claimed'; otherwise 'not reproduced'"
+    "a range claim is reproduced when the 95% CI over seeds of the measured value lies inside the claimed range; "
+    "a CI that overlaps the range but reaches past it is 'inconclusive' (the verdict says which side); entirely "
+    "beyond it in the claimed direction: 'larger than claimed'; entirely short of it but in the claimed direction: "
+    "'smaller than claimed'; otherwise (short of it, reaching the other direction) 'not reproduced'"
 )
 KL_NOTE = "judged on ce's runs: KL and CE have identical gradients (tested)"
 
@@ -137,6 +139,10 @@ def range_verdict(lo_ci: float, hi_ci: float, lo: float, hi: float) -> str:
         return SMALLER if lo_ci > 0 else "not reproduced"
     if lo_ci > hi:
         return LARGER
+    below, above = lo_ci < lo, hi_ci > hi
+    if below or above:
+        side = "below and above" if below and above else "below" if below else "above"
+        return f"{INCONCLUSIVE} (the CI reaches {side} the range)"
     return "reproduced"
 
 
@@ -163,7 +169,9 @@ def _pairs(study, metric: str, a: str, b: str) -> tuple[dict[str, tuple[float, f
 def reduction(study, metric: str, a: str, b: str, lo: float, hi: float = 100.0, unit: str = "less"):
     """100 (1 - mean_a / mean_b) per task where both ran, with a bootstrap 95% CI over seeds, judged
     by RANGE_RULE against [lo, hi] (a one-sided claim such as '>95% less' has hi = 100). The claim's
-    verdict is the tasks' common verdict, 'not reproduced' when they differ. Times are compared per
+    verdict is the tasks' common verdict; where they differ: 'larger' ('smaller') than claimed when
+    some task is past (short of) the range and none falls on the other side, 'inconclusive' when every
+    task is reproduced or inconclusive, else 'not reproduced'. Times are compared per
     task between runs timed on one CPU (``_pair_runs``)."""
     a, note = _label(study, a)
     if metric not in study.runs:
@@ -184,12 +192,16 @@ def reduction(study, metric: str, a: str, b: str, lo: float, hi: float = 100.0, 
     if not verdicts:
         return "-", NM, envs, note
     kinds = set(verdicts)
+    beyond = {"reproduced", LARGER, f"{INCONCLUSIVE} (the CI reaches above the range)"}
+    short = {"reproduced", SMALLER, f"{INCONCLUSIVE} (the CI reaches below the range)"}
     if len(kinds) == 1:
         verdict = verdicts[0]
-    elif kinds <= {"reproduced", LARGER}:  # in the claimed direction everywhere, beyond the range somewhere
+    elif LARGER in kinds and kinds <= beyond:  # past the range somewhere, never short of it
         verdict = LARGER
-    elif kinds <= {"reproduced", SMALLER}:
+    elif SMALLER in kinds and kinds <= short:
         verdict = SMALLER
+    elif all(k == "reproduced" or k.startswith(INCONCLUSIVE) for k in kinds):
+        verdict = INCONCLUSIVE
     else:
         verdict = "not reproduced"
     if len(kinds) > 1:
@@ -242,9 +254,11 @@ def best(study, env: str, winners: tuple[str, ...], min_seeds: int = stats.MIN_S
     r = shown[shown.label.isin(PAPER_METHODS)]  # the paper's methods decide; qbins's own agents are shown
     if r.empty or r.groupby("label").seed.nunique().min() < min_seeds:
         return "-", NM, [env], f"needs {env} with >= {min_seeds} seeds per agent"
+    win = {w for w in winners} | ({"ce"} if "kl" in winners else set())
+    if not win & set(r.label):  # the claimed winner never ran here: nothing to judge it on
+        return "-", NM, [env], f"{' / '.join(winners)} did not run on {env}"
     means = r.groupby("label").eval_return_mean.mean()
     others = shown[~shown.label.isin(PAPER_METHODS)].groupby("label").eval_return_mean.mean()
-    win = {w for w in winners} | ({"ce"} if "kl" in winners else set())
     top = str(means.idxmax())
     notes = [KL_NOTE] if "kl" in winners else []
     claimed = [w for w in means.index if w in win]
@@ -290,16 +304,15 @@ def significant(study, a: str, b: str, env: str | None = None, alpha: float = 0.
             f"{d_hi:+.1f}), d_z={t['effect']:.2f}; smallest detectable at power 0.8, alpha {alpha:g}: d_z {mde:.2f} "
             f"(~{mde * sd:.1f} return)"
         )
-        if call == "no":
-            seen = abs(t["effect"]) if np.isfinite(t["effect"]) else 0.0
-            n = t["n"]
-            if seen < mde:
-                why = (
-                    f"{e}: underpowered: the observed d_z {seen:.2f} is below the {mde:.2f} that {n} seeds detect "
-                    "with power 0.8, so 'not reproduced' cannot tell no effect from a small one"
-                )
-            else:
-                why = f"{e}: {n} seeds detect d_z >= {mde:.2f} with power 0.8: no effect of the size observed"
+        if call == "yes" and (t["t"] > 0) != better:  # significant, the other way round
+            ahead, behind = (b, a) if better else (a, b)
+            why = f"{e}: significant in the opposite direction: {ahead} ahead of {behind} (p={t['p']:.3g})"
+            note = "; ".join(x for x in (note, why) if x)
+        elif call == "no":  # the design's power, never a reading of the observed effect
+            why = (
+                f"{e}: not significant; the design ({t['n']} paired seeds, alpha {alpha:g}) detects d_z >= {mde:.2f} "
+                "with power 0.8, so a smaller effect either way is not ruled out"
+            )
             note = "; ".join(x for x in (note, why) if x)
     if not calls or any(c.startswith("not called") for c, _ in calls):
         return "; ".join(parts) or "-", NM, envs, note
@@ -307,21 +320,24 @@ def significant(study, a: str, b: str, env: str | None = None, alpha: float = 0.
     return "; ".join(parts), "reproduced" if ok else "not reproduced", envs, note
 
 
-def q_mae_vs_best(study, a: str, env: str, baselines: tuple[str, ...], min_reduction: float):
+def q_mae_vs_best(study, a: str, env: str, baselines: tuple[str, ...], lo: float, hi: float):
+    """``a``'s Q-value MAE against the best (lowest-MAE) of the paper's ``baselines`` on ``env``: the
+    reduction 100 (1 - MAE_a / MAE_best) with a bootstrap 95% CI over seeds, judged by RANGE_RULE
+    against the claimed [lo, hi]."""
     a, note = _label(study, a)
     have = [b for b in baselines if len(_runs(study, b, env))]
     if not len(_runs(study, a, env)) or not have:
         return "-", NM, [env], note
-    ref = min(_mean(study, "q_mae", b, env) for b in have)
-    mine = _mean(study, "q_mae", a, env)
-    red = 100 * (1 - mine / ref)
-    text = change_text(mine / ref, "lower")
-    return (
-        f"{text} ({a} {mine:.1f} vs best baseline {ref:.1f})",
-        "reproduced" if red >= min_reduction else ("not reproduced"),
-        [env],
-        note,
-    )
+    best = min(have, key=lambda b: _mean(study, "q_mae", b, env))
+    va, vb = (_runs(study, x, env).q_mae.dropna() for x in (a, best))
+    if not len(va) or not len(vb):
+        return "-", NM, [env], note
+    ratio, r_lo, r_hi = stats.ratio_ci(va, vb)
+    verdict = range_verdict(100 * (1 - r_hi), 100 * (1 - r_lo), lo, hi)
+    ci = "" if r_lo == r_hi else f" (95% CI {change_text(r_hi, 'lower')} to {change_text(r_lo, 'lower')})"
+    means = f"{a} {va.mean():.1f} vs the best of the paper's baselines, {best} {vb.mean():.1f}"
+    text = f"{change_text(ratio, 'lower')}{ci} ({means})"
+    return text, verdict, [env], note
 
 
 def equal(study, a: str, b: str, alpha: float = 0.05):

@@ -20,6 +20,7 @@ class Study:
     metrics: pd.DataFrame  # long: env, label, seed + metrics.csv columns
     failed: pd.DataFrame
     studies: tuple[str, ...] = ()  # the named studies (``qbins study --study``) that made it, from study.json
+    derived: bool = False  # ``qbins.analysis.tables.add_derived`` has run (it must run once: it divides)
 
 
 def load_study(path: str | Path) -> Study:

@@ -139,7 +139,8 @@ CLAIMS: list[Claim] = [
         "Table 3, 4.5.4",
         "MAE of Q(s, pi(s)) vs the Monte-Carlo return",
         "q_mae_vs_best",
-        dict(a="kl", env="Pendulum-v1", baselines=("sac", "td3", "ctd4"), min_reduction=5.0),
+        # the paper's baselines only (td3 is qbins's, not the paper's); "~10%" read as 7.5-12.5% (5% is not ~10%)
+        dict(a="kl", env="Pendulum-v1", baselines=("sac", "ctd4"), lo=7.5, hi=12.5),
     ),
     Claim(
         "KL (the proposed method) has the highest final return on LunarLander",

@@ -1,6 +1,6 @@
 """Other people's learning curves (the MuJoCo anchors) and qbins's runs beside them.
 
-``docs/references/mujoco-published.csv`` (one row per source, algorithm, task, seed, evaluation
+``qbins/references/mujoco-published.csv`` (package data) (one row per source, algorithm, task, seed, evaluation
 step) and its provenance ``mujoco-published.json`` (repository, path, commit, seeds, protocol per
 curve set) are built by ``scripts/published_anchors.py`` from the SimbaV2 and TD3 repositories.
 """
@@ -28,7 +28,7 @@ from qbins.errors import QbinsError
 
 PROVENANCE_FIELDS = ("source", "algorithm", "repository", "path", "commit", "seeds", "protocol")
 COLUMNS = ("source", "algorithm", "task", "env", "seed", "step", "value")
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "docs" / "references"
+DEFAULT_DIR = Path(__file__).resolve().parents[1] / "references"  # package data: found from any install
 
 
 def load_published(folder: str | Path = DEFAULT_DIR, name: str = "mujoco-published") -> tuple[pd.DataFrame, list]:
@@ -65,9 +65,9 @@ def at_step(table: pd.DataFrame, step: int) -> pd.DataFrame:
 
 
 def summary(values) -> dict[str, float]:
-    """Mean, IQM, the bootstrap 95% CI of the mean, and the number of seeds."""
+    """Mean, IQM, the bootstrap 95% CI of the mean (from 3 seeds), and the number of seeds."""
     v = np.asarray(values, float)
-    lo, hi = stats.bootstrap_ci(v) if v.size > 1 else (float("nan"), float("nan"))
+    lo, hi = stats.bootstrap_ci(v) if v.size >= stats.MIN_SEEDS_FOR_CI else (float("nan"), float("nan"))
     return {"mean": float(v.mean()), "iqm": float(stats.iqm(v)), "ci_lo": lo, "ci_hi": hi, "seeds": int(v.size)}
 
 
@@ -76,7 +76,8 @@ def side_by_side(ours: pd.DataFrame, published: pd.DataFrame, step: int) -> pd.D
     published curves at ``step``, each with mean, IQM, 95% CI and seeds."""
     rows = []
     for (task, label), g in ours.groupby(["task", "label"]):
-        rows.append({"task": task, "algorithm": f"qbins {label}", "step": step, **summary(g.value)})
+        used = int(g["at"].median()) if "at" in g else step
+        rows.append({"task": task, "algorithm": f"qbins {label}", "step": used, **summary(g.value)})
     pub = at_step(published, step)
     for (task, source, algorithm), g in pub.groupby(["task", "source", "algorithm"]):
         used = int(g.step.median())
@@ -84,23 +85,44 @@ def side_by_side(ours: pd.DataFrame, published: pd.DataFrame, step: int) -> pd.D
     return pd.DataFrame(rows).sort_values(["task", "algorithm"]).reset_index(drop=True)
 
 
-def _ours(study_dir: Path) -> pd.DataFrame:
-    """qbins's final returns (the 10-episode test at the end of the budget) per task, label, seed."""
+def _ours(study_dir: Path, step: int | None = None) -> tuple[pd.DataFrame, list[str]]:
+    """qbins's returns at ``step`` per task, label, seed, and the runs left out: a run that trained
+    exactly ``step`` steps counts with its final test (the 10-episode test at the end of its budget),
+    a longer one with its periodic evaluation nearest ``step`` (column ``at``: the step used), and one
+    that never reached ``step`` is left out and named (``step=None``: every run at its own end)."""
     from qbins.analysis.load import load_study
 
-    runs = load_study(study_dir).runs
-    return pd.DataFrame(
+    study = load_study(study_dir)
+    runs = study.runs
+    out = pd.DataFrame(
         {
             "task": runs.env.str.split("-").str[0],
             "env": runs.env,
             "label": runs.label,
             "seed": runs.seed,
             "value": runs.eval_return_mean,
+            "at": runs.total_steps,
             "steps": runs.total_steps,
             "ms_per_step": 1000.0 / runs.learn_steps_per_s,
             "cpu": runs.get("cpu", pd.Series("", index=runs.index)),
         }
     )
+    if step is None:
+        return out, []
+    short = out.steps < step
+    left = [f"{r.env}/{r.label}/seed_{r.seed} (trained {r.steps:,} steps)" for r in out[short].itertuples()]
+    out = out[~short].copy()
+    m = study.metrics
+    evals = m[(m.split == "eval") & (m.metric == "return_mean")]
+    for i, r in out[out.steps > step].iterrows():
+        e = evals[(evals.env == r.env) & (evals.label == r.label) & (evals.seed == r.seed)]
+        if e.empty:
+            left.append(f"{r.env}/{r.label}/seed_{r.seed} (no evaluation to read at {step:,})")
+            out = out.drop(index=i)
+            continue
+        near = e.loc[(e.step - step).abs().idxmin()]
+        out.loc[i, ["value", "at"]] = [float(near.value), int(near.step)]
+    return out, left
 
 
 def _fmt(row) -> str:
@@ -143,7 +165,7 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
             p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
             lines.append(f"\nP(ce_plus > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
     if figure is not None:
-        path = performance_profile(mats, figure, title=f"MuJoCo at {ours.steps.max():,} steps")
+        path = performance_profile(mats, figure, title=f"MuJoCo at {int(ours['at'].max()):,} steps")
         lines += ["", f"![performance profiles]({figure_link(path, markdown)})"]
     return lines
 
@@ -174,7 +196,12 @@ def mujoco_report(
     written; without it, by the figure's file name)."""
     published, prov = load_published(folder)
     meta = json.loads((Path(folder) / "mujoco-published.json").read_text())
-    ours = _ours(Path(study_dir))
+    ours, left_out = _ours(Path(study_dir), step)
+    if ours.empty:
+        raise QbinsError(
+            f"no run of {str(study_dir)!r} reached step {step:,}: pass a --step its runs reached "
+            f"(left out: {'; '.join(left_out[:3])}{' ...' if len(left_out) > 3 else ''})"
+        )
     table = side_by_side(ours, published[published.task.isin(ours.task)], step)
     sac_1m = at_step(published[(published.source == "SimbaV2") & (published.algorithm == "SAC")], 1_000_000)
     reference = sac_1m.groupby("task").value.mean().to_dict()
@@ -189,6 +216,7 @@ def mujoco_report(
             "|---|---|---|---|---|---|---|",
             *(_fmt(r) for r in table.itertuples()),
             "",
+            *([f"Left out (they never reached step {step:,}): {'; '.join(left_out)}.", ""] if left_out else []),
             "Published curves:",
             *sources,
             "",

@@ -33,9 +33,13 @@ def bootstrap_ci(x, statistic=np.mean, level: float = 0.95, seed: int = 0, n: in
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+MIN_SEEDS_FOR_CI = 3  # the tables show a bootstrap CI of the mean from 3 seeds (of 2 it says next to nothing)
+
+
 def describe(x) -> dict[str, float]:
+    """n, mean, std, IQM and the bootstrap 95% CI of the mean (NaN below ``MIN_SEEDS_FOR_CI`` seeds)."""
     x = np.asarray(x, dtype=float)
-    lo, hi = bootstrap_ci(x)
+    lo, hi = bootstrap_ci(x) if x.size >= MIN_SEEDS_FOR_CI else (float("nan"), float("nan"))
     return {
         "n": int(x.size),
         "mean": float(x.mean()) if x.size else float("nan"),

@@ -43,7 +43,10 @@ def add_derived(study: Study) -> Study:
     """Per-run measures the report judges claims on: seconds per training step (after the warm-up,
     evaluation and compilation excluded; a population's S seeds share its wall clock, so a seed's
     step costs 1/S of the population's, and so does its episode) and the volatility of the per-episode
-    mean Q estimate."""
+    mean Q estimate. Idempotent: a study it has already seen is returned as it is (a second pass
+    would divide a population's times by S again)."""
+    if study.derived:
+        return study
     r = study.runs.copy()
     size = r["population_size"].fillna(1) if "population_size" in r else 1
     if "learn_steps_per_s" in r:
@@ -56,6 +59,7 @@ def add_derived(study: Study) -> Study:
         vol.reset_index(), on=["env", "label", "seed"], how="left"
     )
     study.runs = r
+    study.derived = True
     return study
 
 

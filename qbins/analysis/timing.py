@@ -32,9 +32,9 @@ def machine_state(runs: pd.DataFrame) -> pd.Series:
 
 
 def timing_group(runs: pd.DataFrame) -> pd.Series:
-    """The conditions each run was timed in, as one label: CPU model and flags, compiled or eager, torch
-    threads, precision, population size, qbins version and whether the machine was busy. Times are
-    compared only within one group (``qbins.analysis.claims._pair_runs``)."""
+    """The conditions each run was timed in, as one label: CPU model and flags, the device, compiled or
+    eager, torch threads, precision, population size, the torch and qbins versions and whether the
+    machine was busy. Times are compared only within one group (``qbins.analysis.claims._pair_runs``)."""
 
     def col(name: str) -> pd.Series:
         if name not in runs:
@@ -46,7 +46,9 @@ def timing_group(runs: pd.DataFrame) -> pd.Series:
     compiled = col("compiled").map({"True": "compiled", "False": "eager", "1": "compiled", "0": "eager"}).fillna("?")
     threads = col("torch_threads").str.replace(r"\.0$", "", regex=True)
     size = col("population_size").replace({"?": "1"}).str.replace(r"\.0$", "", regex=True)
+    device = col("device").replace({"?": "device unrecorded"})
     return (
-        cpu + " [" + flags + "], " + compiled + ", " + threads + " thread(s), " + col("precision_used")
-        + ", population " + size + ", qbins " + col("qbins_version") + ", " + machine_state(runs)
+        cpu + " [" + flags + "], " + device + ", " + compiled + ", " + threads + " thread(s), "
+        + col("precision_used") + ", population " + size + ", torch " + col("torch_version")
+        + ", qbins " + col("qbins_version") + ", " + machine_state(runs)
     )  # fmt: skip

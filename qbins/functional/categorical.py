@@ -42,11 +42,14 @@ def project(
     gamma: float,
     support: Tensor,
     lower_bound: Tensor | None = None,
+    next_bonus: Tensor | None = None,
 ) -> Tensor:
-    """Project the Bellman-shifted distribution r + gamma z (1 - d) back onto ``support``.
+    """Project the Bellman-shifted distribution r + gamma (1 - d) (z + c) back onto ``support``.
 
     C51 projection (Bellemare et al. 2017, Alg. 1; Kim 2025, Alg. 1):
-    Tz_i = r + gamma z_i (1 - terminated); optionally Tz_i = max(Tz_i, G) (lower bound, spec
+    Tz_i = r + gamma (z_i + c) (1 - terminated), c a per-sample bonus of the next state (SAC's
+    entropy term -alpha log pi(a'|s'), 0 when ``next_bonus`` is None: each atom is shifted by it, as
+    the scalar target adds it to min Q'); optionally Tz_i = max(Tz_i, G) (lower bound, spec
     "Q-value lower bound", applied before the clamp); clamp to [V_min, V_max];
     b = (Tz_i - V_min) / dz; mass p_i goes to floor(b) with weight (1 - frac(b)) and to
     floor(b) + 1 with weight frac(b). When b is an integer all the mass stays on that atom, so
@@ -59,6 +62,7 @@ def project(
         gamma: discount.
         support: (K,) evenly spaced atoms.
         lower_bound: optional (B,) per-sample lower bound (use -inf for "no bound").
+        next_bonus: optional (B,) per-sample shift of the next state's atoms.
     Returns:
         (B, K) projected target probabilities, same dtype as ``next_probs``.
     """
@@ -66,7 +70,8 @@ def project(
     v_min, v_max = support[0], support[-1]
     dz = (v_max - v_min) / (k - 1)
     not_done = (1.0 - terminated.to(next_probs.dtype)).unsqueeze(-1)  # (B, 1)
-    tz = rewards.to(next_probs.dtype).unsqueeze(-1) + gamma * not_done * support  # (B, K)
+    atoms = support if next_bonus is None else support + next_bonus.to(next_probs.dtype).unsqueeze(-1)  # (B, K)
+    tz = rewards.to(next_probs.dtype).unsqueeze(-1) + gamma * not_done * atoms  # (B, K)
     if lower_bound is not None:
         tz = torch.maximum(tz, lower_bound.to(tz.dtype).unsqueeze(-1))
     tz = tz.clamp(v_min, v_max)

@@ -111,6 +111,36 @@ def _losses(agents, env):
     return out
 
 
+# The MuJoCo recipe screening (docs/mujoco.md, "The recipe screening"): the field's cheap ingredients
+# added one at a time to the SAC actor over the recommended categorical critic, the matched MSE control
+# (SAC with every non-critic ingredient) and the TD3-style ce_plus with the same ingredients.
+_RECIPE = dict(support="scaled", obs_norm=True, gamma="auto")
+RECIPE_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "sac_ce": ("sac_ce", {}),  # support=auto: no MuJoCo task has a hand-set support
+    # scaled rewards under SAC's default temperature of 1 (the first screening runs): the entropy term
+    # then drowns rewards of a few hundredths a step until alpha has fallen
+    "sac_ce_scaled": ("sac_ce", dict(support="scaled", init_alpha=1.0)),
+    "sac_ce_scaled_a": ("sac_ce", dict(support="scaled")),  # the temperature starts at 0.01 (SimbaV2)
+    "sac_ce_scaled_obs": ("sac_ce", dict(support="scaled", obs_norm=True)),
+    "sac_ce_scaled_obs_gamma": ("sac_ce", dict(_RECIPE)),
+    "sac_matched": ("sac", dict(reward_scale="auto", obs_norm=True, gamma="auto")),
+    "ce_plus_recipe": ("ce_plus", dict(_RECIPE)),
+}
+# two updates per env step: the chosen variant beside its control at 2 (as compute allows)
+RECIPE_UPS2_VARIANTS = {
+    f"{label}_ups2": (agent, {**sets, "updates_per_step": 2})
+    for label, (agent, sets) in RECIPE_VARIANTS.items()
+    if label in ("sac_ce_scaled_obs_gamma", "sac_matched")
+}
+
+
+def _variants(table):
+    def study(agents, env):  # the variants name their own agents: --agents is not used
+        return [(label, agent, dict(sets)) for label, (agent, sets) in table.items()]
+
+    return study
+
+
 # The timing study: the paper's time claims judged like for like. Every paper method on every paper
 # task and, on Pendulum, ce with the paper's two costlier losses (its claims 3.5.3), each for the same
 # fixed number of learning steps after the paper preset's warm-up, no evaluation during training and
@@ -148,6 +178,8 @@ STUDIES = {
     "critic": _critic,
     "losses": _losses,
     "timing": _timing,
+    "recipe": _variants(RECIPE_VARIANTS),
+    "recipe_ups2": _variants(RECIPE_UPS2_VARIANTS),
 }
 
 

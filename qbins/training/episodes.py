@@ -90,10 +90,16 @@ class Episode:
 
 def collect(cfg: Config, env, agent, buffer: ReplayBuffer, obs, step: int, episode: int):
     """One env step: a uniform random action during the warm-up, the exploring policy after;
-    the transition goes into the buffer. Returns ``(next_obs, reward, terminated, truncated)``."""
+    the transition goes into the buffer (raw: the agent normalises and scales what it samples).
+    The observation acted on and the reward join the agent's running statistics (``obs_norm``, the
+    reward scale). Returns ``(next_obs, reward, terminated, truncated)``."""
+    if agent.obs_normaliser is not None:
+        agent.observe(obs)
     action = env.action_space.sample() if step <= cfg.warmup_steps else agent.act(obs, deterministic=False)
     next_obs, reward, terminated, truncated, _ = env.step(action)
     check_finite_step(step, episode, next_obs, reward)
+    if agent.reward_scaler is not None:
+        agent.observe_reward(reward, bool(terminated or truncated))
     buffer.add(obs, action, reward, next_obs, terminated)
     return next_obs, reward, terminated, truncated
 
@@ -105,9 +111,26 @@ def update(cfg: Config, agent, buffer: ReplayBuffer, sampler: torch.Generator, s
     return {}
 
 
+def updates(cfg: Config, agent, buffer: ReplayBuffer, sampler: torch.Generator, step: int, episode) -> None:
+    """``updates_per_step`` gradient updates of one env step, each added to ``episode``'s sums."""
+    for _ in range(cfg.updates_per_step):
+        episode.add_update(update(cfg, agent, buffer, sampler, step))
+
+
+def eval_seed(seed: int, step: int) -> int:
+    """The first reset's seed of the periodic evaluation at ``step``: seed + 10,000 + step below the
+    final test's seed (seed + 1,000,000), and from there on moved 3,000,000 further, past the test's
+    and the Q-accuracy episodes' seeds (seed + 2,000,000 + episode), so that none of them coincide
+    whatever the budget (they would at step 990,000 of a 1M-step run); earlier steps keep their seeds."""
+    from qbins.training.recording import TEST_SEED_OFFSET
+
+    base = EVAL_SEED_OFFSET + step
+    return seed + (base if base < TEST_SEED_OFFSET else base + 3 * TEST_SEED_OFFSET)
+
+
 def evaluate(cfg: Config, agent, eval_env, step: int) -> dict[str, float]:
     """Periodic evaluation on its own env, seeded from the step: it consumes no training RNG."""
-    r = run_episodes(agent, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET + step)
+    r = run_episodes(agent, eval_env, cfg.eval_episodes, eval_seed(cfg.seed, step))
     return {"return_mean": r.mean(), "return_std": r.std()}
 
 

@@ -24,6 +24,7 @@ from qbins import compile_costs
 from qbins.config import Config, check_device_available
 from qbins.errors import QbinsError
 from qbins.fastpath import ThreadShare, decide_compile
+from qbins.training.callbacks import CallbackInfo, check_callbacks, run_callbacks
 from qbins.training.episodes import (
     Episode,
     check_finite_episode,
@@ -31,7 +32,7 @@ from qbins.training.episodes import (
     collect,
     evaluate,
     set_auto_support,
-    update,
+    updates,
 )
 from qbins.training.members import Member, episode_state, make_member, own_rng
 from qbins.training.recording import Progress, compile_time, sample_load, summarise
@@ -90,6 +91,7 @@ def train(
     progress: bool | None = None,
     overwrite: bool = False,
     resume: bool = False,
+    callbacks=(),
 ) -> tuple[dict[str, Any], Any]:
     """Train ``cfg.agent`` on ``cfg.env`` for ``cfg.steps`` steps (or ``cfg.episodes`` episodes);
     write the run to ``out``. It is ``train_population([cfg], [out])``: a population of one.
@@ -98,7 +100,9 @@ def train(
     (continue from ``out/resume.pt``). Returns ``(summary, agent)``; the summary is also
     written to ``out/summary.json``, last and atomically. A run that fails raises.
     """
-    [(result, agent)] = train_population([cfg], [out], progress=progress, overwrite=overwrite, resume=resume)
+    [(result, agent)] = train_population(
+        [cfg], [out], progress=progress, overwrite=overwrite, resume=resume, callbacks=callbacks
+    )
     if isinstance(result, BaseException):
         raise result
     return result, agent
@@ -111,6 +115,7 @@ def train_population(
     progress: bool | None = None,
     overwrite: bool = False,
     resume: bool = False,
+    callbacks=(),
 ) -> list[tuple[dict[str, Any] | BaseException, Any]]:
     """Train S seeds of one (task, agent) config in one process: a population.
 
@@ -121,7 +126,8 @@ def train_population(
     (``qbins.agents.compiled.PopulationUpdate``): seed k's results do not depend on which seeds
     share its population (bit for bit among populations of one size; across sizes, up to the
     rounding of differently shaped matmul kernels). A seed that fails (e.g. diverges) stops
-    alone. Returns ``(summary or the exception, agent)`` per seed, in order.
+    alone. ``callbacks``: called at every seed's episode ends and evaluations
+    (``qbins.training.callbacks``). Returns ``(summary or the exception, agent)`` per seed, in order.
     """
     cfgs = list(cfgs)
     outs = [None] * len(cfgs) if outs is None else [Path(o) if o is not None else None for o in outs]
@@ -136,21 +142,27 @@ def train_population(
     if len(set(seeds)) != len(seeds):
         raise QbinsError(f"a population's seeds must differ: got {seeds}")
     check_device_available(base.device)
+    callbacks = check_callbacks(callbacks)
     saved = [load_resume(c, o) if resume else None for c, o in zip(cfgs, outs)]
     if resume and len({s["loop"]["step"] for s in saved}) > 1:
         steps = ", ".join(f"seed {c.seed}: {s['loop']['step']}" for c, s in zip(cfgs, saved))
         raise QbinsError(f"cannot resume the population: its checkpoints are at different steps ({steps})")
+    if resume and progress is not False:
+        at = ", ".join(f"{str(o)!r} from step {s['loop']['step']:,}" for o, s in zip(outs, saved))
+        print(f"qbins: resuming {at}", file=sys.stderr, flush=True)
     torch.set_flush_denormal(True)  # Adam moments of dead ReLUs decay into slow subnormal floats
     pinned = saved[0]["loop"].get("threads") if resume and base.threads == 0 else None
     threads = ThreadShare(pinned or base.threads)  # resumed with threads=0: the count it had when it saved
     try:
-        return _train(cfgs, outs, saved, threads, progress, overwrite, resume)
+        return _train(cfgs, outs, saved, threads, progress, overwrite, resume, callbacks)
     finally:
         threads.close()
 
 
-def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool):
+def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool, callbacks=()):
     members = [make_member(c, o, s, overwrite, resume) for c, o, s in zip(cfgs, outs, saved)]
+    for m in members:
+        m.callbacks = callbacks
     first, cfg = members[0], cfgs[0]
     cost_key = compile_costs.cost_key(
         cfg, first.agent.obs_dim, first.agent.act_dim, torch.get_num_threads(), len(members)
@@ -211,6 +223,8 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
 
 
 def _loop(members: list[Member], population, clock: Clock, extra, threads: ThreadShare, bar, signals) -> None:
+    # ``threads`` was decided when the run started and is kept for its life (and its resume): a count
+    # that followed the other trainers would change the matmuls' rounding, and so the run's numbers
     """Step every unfinished seed in lockstep until all are done (or a signal stops them)."""
     first = members[0]
     while True:
@@ -230,8 +244,6 @@ def _loop(members: list[Member], population, clock: Clock, extra, threads: Threa
         save = bool(running) and all(m.ended and _checkpoint_due(m) for m in running)
         for m in running:
             _guard(m, lambda m=m, save=save: _after_step(m, clock, save))
-        if any(m.ended for m in running):
-            threads.refresh()
         bar.update(max(m.state.step for m in active), first.state.last_return, first.last_eval)
 
 
@@ -285,15 +297,20 @@ def _collect_step(m: Member, clock: Clock) -> None:
 
 
 def _update_step(active: list[Member], members: list[Member], population) -> None:
-    """One gradient update for every seed past its warm-up: its own agent's in a population of one,
-    one vmapped update of all seeds otherwise (finished seeds' slices run on, discarded)."""
+    """``updates_per_step`` gradient updates for every seed past its warm-up: its own agent's in a
+    population of one, one vmapped update of all seeds otherwise (finished seeds' slices run on,
+    discarded)."""
     ready = [m for m in active if m.state.step > m.cfg.warmup_steps and len(m.buffer) >= m.cfg.batch_size]
     if population is None:
         for m in ready:
-            m.ep.add_update(update(m.cfg, m.agent, m.buffer, m.sampler, m.state.step))
+            updates(m.cfg, m.agent, m.buffer, m.sampler, m.state.step, m.ep)
         return
-    if not ready:
-        return
+    for _ in range(members[0].cfg.updates_per_step if ready else 0):
+        _population_update(ready, members, population)
+
+
+def _population_update(ready: list[Member], members: list[Member], population) -> None:
+    """One vmapped update of the seeds in ``ready``."""
     for m in ready:
         with own_rng(m):
             m.inputs = m.agent.update_inputs(m.buffer.sample(m.cfg.batch_size, m.sampler))
@@ -306,7 +323,7 @@ def _update_step(active: list[Member], members: list[Member], population) -> Non
     metrics = population([m.inputs if m in ready else filler for m in members], flag=flags.pop())
     for i, m in enumerate(members):
         if m in ready:
-            m.ep.add_update({k: v[i] for k, v in metrics.items()})
+            m.ep.add_update(m.agent.task_units({k: v[i] for k, v in metrics.items()}))
 
 
 def _after_step(m: Member, clock: Clock, save: bool) -> None:
@@ -323,12 +340,14 @@ def _after_step(m: Member, clock: Clock, save: bool) -> None:
         state.last_return = m.ep.ret
         if step > cfg.warmup_steps:
             sample_load(state)
+        _call_back(m, "episode", metrics)
     if cfg.eval_every and step % cfg.eval_every == 0:
         t0 = time.perf_counter()
         metrics = evaluate(cfg, m.agent, m.eval_env, step)
         clock.eval_s += time.perf_counter() - t0
         m.record("eval", step, state.episode, state.train_time_s, metrics)
         m.last_eval = float(metrics["return_mean"])
+        _call_back(m, "eval", metrics)
     if m.ended:  # checkpoint before the reset (the env's RNG is then all its state)
         if save:
             state.last_checkpoint = step
@@ -338,6 +357,14 @@ def _after_step(m: Member, clock: Clock, save: bool) -> None:
         check_finite_step(step, state.episode + 1, m.obs, 0.0)
         m.agent.reset_noise()
         m.ep = Episode(clock.now())
+
+
+def _call_back(m: Member, event: str, metrics: dict[str, float]) -> None:
+    """The callbacks of one event of one seed; one that returns False stops the seed (normally)."""
+    if not m.callbacks:
+        return
+    info = CallbackInfo(event, m.state.step, m.state.episode, dict(metrics), m.agent, m.cfg, m.out)
+    m.stopped_by = m.stopped_by or run_callbacks(m.callbacks, info)
 
 
 def _finish(m: Member, clock: Clock, extra: dict[str, Any]) -> None:
@@ -350,6 +377,8 @@ def _finish(m: Member, clock: Clock, extra: dict[str, Any]) -> None:
             m.state.train_time_s += clock.now() - m.ep.start_s
         summary = summarise(cfg, m.state, clock, agent, m.eval_env)
         summary.update(**extra, precision_used=agent.precision)
+        if m.stopped_by is not None:
+            summary["stopped_by_callback"] = m.stopped_by
         if agent.precision != cfg.precision:
             summary["warnings"] = [*summary.get("warnings", []), agent.precision_reason]
         m.env.close()

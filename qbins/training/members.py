@@ -50,8 +50,12 @@ class Member:
     reset_env_rng: dict[str, Any] | None = None  # ... or the env's RNG state just before that reset
     saved_episode: dict[str, Any] | None = None  # the unfinished episode of a resume.pt written on a signal
     last_eval: float | None = None  # mean return of its last periodic evaluation (for the progress line)
+    callbacks: tuple = ()  # the Python API's callbacks (qbins.training.callbacks)
+    stopped_by: str | None = None  # the callback that asked this seed to stop
 
     def wants_more(self) -> bool:
+        if self.stopped_by is not None:
+            return False
         return self.state.step < self.cfg.steps and not (self.cfg.episodes and self.state.episode >= self.cfg.episodes)
 
 

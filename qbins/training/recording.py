@@ -87,14 +87,22 @@ class Progress:
             took = compiled - self.last_compile  # compiling in this interval: not part of the rate
             rate = (step - self.last_step) / max(now - self.last_t - took, 1e-9)
             self.last_t, self.last_step, self.last_compile = now, step, compiled
-            eta = (self.total - step) / rate if rate > 0 else float("nan")
+            if step < self.warmup:  # random actions are far cheaper than learning: no ETA from their rate
+                left = format_duration((self.warmup - step) / rate if rate > 0 else float("nan"))
+                when = f"ETA after the warm-up (it ends in {left})"
+            elif step == self.warmup:
+                when = "ETA on the next line (learning starts)"
+            else:
+                when = f"ETA {format_duration((self.total - step) / rate if rate > 0 else float('nan'))}"
             phase = " (warm-up)" if step <= self.warmup else f" (compiling took {took:.1f} s)" if took > 0 else ""
             print(
-                f"{self.label} step {step:,}/{self.total:,} {rate:.0f} steps/s{phase} ETA {format_duration(eta)} "
+                f"{self.label} step {step:,}/{self.total:,} {rate:.0f} steps/s{phase} {when} "
                 f"{self._returns(last_return, last_eval)}",
                 file=sys.stderr,
                 flush=True,
             )
+        if step == self.warmup and self.bar is None:  # the next line's rate is the learning part's alone
+            self.last_t, self.last_step, self.last_compile = time.perf_counter(), step, self.compile_s()
 
     def close(self) -> None:
         if self.bar is not None:
@@ -203,6 +211,7 @@ def summarise(cfg: Config, state: LoopState, clock: Clock, agent, eval_env) -> d
         "compile_time_s": compile_time,
         **quality,
         "torch_version": torch.__version__,
+        "device": str(agent.device),
         "cpu": cpu_model(),
         "cpu_flags": cpu_flags(),
         "qbins_version": code_version(),

@@ -134,14 +134,33 @@ def load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
     return saved
 
 
+def _load_reason(e: Exception) -> str:
+    """Why ``torch.load`` refused a file, in one whole sentence: never torch's advice to retry with
+    ``weights_only=False`` (unsafe for a file from elsewhere), never a sentence cut short."""
+    import re
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip()
+    if text.startswith("Weights only load failed"):
+        cls = re.search(r"GLOBAL (\S+) was not an allowed global", text)
+        op = re.search(r"(Unsupported operand \d+)", text)
+        what = (
+            f"it holds an object of class {cls.group(1)}"
+            if cls
+            else (op.group(1) if op else "not tensors and plain data")
+        )
+        return f"{what}; a checkpoint is only read as tensors and plain data, never run as code"
+    first = text.split("\n")[0] if text else type(e).__name__
+    sentence = re.match(r"(.+?[.!?])(\s|$)", first)
+    return (sentence.group(1) if sentence else first).rstrip(".")
+
+
 def load_torch(path: Path) -> dict[str, Any]:
     """``torch.load`` with ``weights_only=True`` (a checkpoint never runs code); any unreadable,
     truncated or unsafe file raises one QbinsError naming it."""
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle, zip and torch errors all mean the same thing to a user
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise QbinsError(f"cannot load {str(path)!r}: not a valid qbins checkpoint ({reason[:200]})") from None
+        raise QbinsError(f"cannot load {str(path)!r}: not a valid qbins checkpoint ({_load_reason(e)})") from None
     if not isinstance(obj, dict):
         raise QbinsError(f"cannot load {str(path)!r}: not a valid qbins checkpoint (got {type(obj).__name__})")
     return obj

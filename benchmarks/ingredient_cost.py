@@ -1,0 +1,113 @@
+"""What the MuJoCo recipe's ingredients cost per step, against ``sac``: one process, one thread.
+
+An env step after the warm-up costs: acting (``Agent.act``), the env, the buffer, the running
+statistics (``Agent.observe`` / ``observe_reward``: obs_norm and the reward scale), and
+``updates_per_step`` updates, each of which prepares its sampled batch (``Agent.prepare``: the
+normalisation and the division by the scale) and runs the (compiled) update. This script times
+each piece apart on HalfCheetah-v4's sizes (17 observations, 6 actions) with a filled buffer, as the
+median of ``--repeats`` blocks of ``--n`` calls, and prints per variant the ms of a learning step and
+the ingredients' share of it. The env's own step (MuJoCo) is timed too, so the share is of a whole
+env step as a run pays it.
+
+Usage: python benchmarks/ingredient_cost.py [--n 300] [--repeats 5] [--compile|--no-compile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+VARIANTS = {
+    "sac": ("sac", {}),
+    "sac+reward_scale=auto": ("sac", dict(reward_scale="auto")),
+    "sac+obs_norm": ("sac", dict(obs_norm=True)),
+    "sac+reward_scale+obs_norm": ("sac", dict(reward_scale="auto", obs_norm=True)),
+    "sac_ce (support=auto)": ("sac_ce", {}),
+    "sac_ce+support=scaled": ("sac_ce", dict(support="scaled")),
+    "sac_ce+scaled+obs_norm": ("sac_ce", dict(support="scaled", obs_norm=True)),
+}
+
+
+def _median_time(fn, n: int, repeats: int) -> float:
+    """Median seconds per call over ``repeats`` blocks of ``n`` calls."""
+    blocks = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        blocks.append((time.perf_counter() - t0) / n)
+    return statistics.median(blocks)
+
+
+def _pieces(agent, buf, batch, x, g, n: int, repeats: int) -> tuple[float, float, float, float]:
+    """Seconds per call of acting, the running statistics, preparing a batch and one whole update."""
+    act = _median_time(lambda: agent.act(x, deterministic=False), n, repeats)
+    stats = _median_time(lambda: (agent.observe(x), agent.observe_reward(0.5, False)), n, repeats)
+    prep = _median_time(lambda: agent.prepare(batch), n, repeats)
+    upd = _median_time(lambda: agent.update(buf.sample(agent.cfg.batch_size, g)), n, repeats)
+    return act, stats, prep, upd
+
+
+def main() -> None:
+    import qbins
+    from qbins.agents import build_agent
+    from qbins.buffer import ReplayBuffer
+    from qbins.envs import make_env
+    from qbins.evaluation import cpu_model
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--n", type=int, default=300)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    env = make_env("HalfCheetah-v4", seed=0)
+    obs, _ = env.reset(seed=0)
+    n_obs, n_act = env.observation_space.shape[0], env.action_space.shape[0]
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (1000, n_act)).astype(np.float32)
+    state = {"i": 0, "obs": obs}
+
+    def env_step():
+        o, r, term, trunc, _ = env.step(actions[state["i"] % 1000])
+        state["i"] += 1
+        state["obs"] = env.reset()[0] if term or trunc else o
+
+    env_s = _median_time(env_step, args.n, args.repeats)
+    print(f"machine: {cpu_model()}, 1 torch thread, update {'compiled' if args.compile else 'eager'}")
+    print(f"HalfCheetah-v4 env.step: {1000 * env_s:.3f} ms")
+    print("| variant | act ms | statistics ms | prepare ms | update ms | learning step ms | ingredients % |")
+    print("|---|---|---|---|---|---|---|")
+    base = None
+    for name, (agent_name, sets) in VARIANTS.items():
+        cfg = qbins.make_config(agent_name, "HalfCheetah-v4", compile=args.compile, **sets)
+        agent = build_agent(cfg, n_obs, n_act)
+        buf = ReplayBuffer(10_000, n_obs, n_act, cfg.gamma)
+        for _ in range(10_000):
+            buf.add(rng.normal(size=n_obs), rng.uniform(-1, 1, n_act), rng.normal(), rng.normal(size=n_obs), False)
+            agent.observe(rng.normal(size=n_obs))
+            agent.observe_reward(float(rng.normal()), False)
+        if cfg.support == "auto":
+            agent.set_support(-1000.0, 1000.0)
+        g = torch.Generator().manual_seed(0)
+        x = rng.normal(size=n_obs).astype(np.float32)
+        for _ in range(30):  # warm (and compile) the update
+            agent.update(buf.sample(cfg.batch_size, g))
+        batch = buf.sample(cfg.batch_size, g)
+        act_s, stats_s, prep_s, upd_s = _pieces(agent, buf, batch, x, g, args.n, args.repeats)
+        uses = agent.obs_normaliser is not None or agent.reward_scaler is not None
+        ingredient = (stats_s + prep_s) if uses else 0.0  # what the ingredients add to a step
+        step = env_s + act_s + upd_s + (stats_s if uses else 0.0)  # update() already includes prepare()
+        base = base or step
+        print(
+            f"| {name} | {1000 * act_s:.3f} | {1000 * stats_s * uses:.3f} | {1000 * prep_s * uses:.3f} | "
+            f"{1000 * upd_s:.2f} | {1000 * step:.2f} ({step / base:.2f}x sac) | {100 * ingredient / step:.1f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()

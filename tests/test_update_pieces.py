@@ -1,0 +1,176 @@
+"""Each piece of the agents' updates on a hand-computed batch, through the agents' own code paths, so
+that deleting or altering the piece fails a test: the lower bounds (vmin, episodic), SAC's entropy
+term, TD3's target smoothing (noise scale, clip, action clamp), terminal handling, the twin min,
+Polyak averaging, the policy delay and the actor's objective. (The categorical targets' entropy
+bonus and projection are in test_recipe.py and test_categorical.py.)"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from qbins.agents import build_agent
+from qbins.buffer import Batch
+from qbins.config import resolve
+from qbins.functional.polyak import polyak_update
+from tests.helpers import random_batch
+
+
+def _q_equals_action(critic, members=2, offsets=(0.0, 0.0)) -> None:
+    """Make every member of a scalar critic with hidden=(4,) compute Q_j(s, a) = a_0 + offsets[j]:
+    hidden unit 0 = relu(a_0 + 2) (positive for a_0 in [-1, 1]), output = h_0 - 2 + offset."""
+    net = critic.net
+    with torch.no_grad():
+        for layer in net.layers:
+            layer.weight.zero_()
+            layer.bias.zero_()
+        obs_dim = net.layers[0].weight.shape[1] - 1  # one action dimension
+        net.layers[0].weight[:, obs_dim, 0] = 1.0
+        net.layers[0].bias[:, 0, 0] = 2.0
+        net.layers[1].weight[:, 0, 0] = 1.0
+        for j in range(members):
+            net.layers[1].bias[j, 0, 0] = -2.0 + offsets[j]
+
+
+def _constant_actor(actor, value: float) -> None:
+    """A deterministic tanh actor whose output is ``value`` everywhere."""
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.zero_()
+        actor.net[-1].bias.fill_(math.atanh(value))
+
+
+def _batch(reward, terminated=None, rtg=None, n=None) -> Batch:
+    n = n or len(reward)
+    return Batch(
+        torch.zeros(n, 3),
+        torch.zeros(n, 1),
+        torch.tensor(reward, dtype=torch.float32),
+        torch.zeros(n, 3),
+        torch.tensor(terminated if terminated is not None else [0.0] * n),
+        torch.tensor(rtg if rtg is not None else [-math.inf] * n),
+    )
+
+
+def _td3(**sets):
+    cfg = resolve("td3", "Pendulum-v1", {"hidden": (4,), **sets})
+    agent = build_agent(cfg, 3, 1)
+    _q_equals_action(agent.critic_target, offsets=(0.0, 0.0))
+    return agent
+
+
+@pytest.mark.parametrize(
+    "pi, noise, want",
+    [
+        (0.3, 1.0, 0.5),  # a' = 0.3 + 0.2 * 1.0 (target_noise 0.2)
+        (0.3, 5.0, 0.8),  # the noise 0.2 * 5 = 1.0 is clipped at 0.5
+        (0.3, -5.0, -0.2),  # ... on both sides
+        (0.9, 2.0, 1.0),  # 0.9 + 0.4 = 1.3: the action is clamped to [-1, 1]
+    ],
+)
+def test_td3_target_smoothing_by_hand(pi, noise, want):
+    agent = _td3()
+    _constant_actor(agent.actor_target, pi)
+    b = _batch([1.0])
+    y = agent._target(b, torch.full((1, 1), noise))
+    assert y.item() == pytest.approx(1.0 + 0.99 * want, abs=1e-5)
+
+
+def test_no_smoothing_when_target_noise_is_zero():
+    agent = _td3(target_noise=0.0)
+    _constant_actor(agent.actor_target, 0.3)
+    y = agent._target(_batch([1.0]), torch.full((1, 1), 5.0))
+    assert y.item() == pytest.approx(1.0 + 0.99 * 0.3, abs=1e-5)
+
+
+def test_terminal_transitions_do_not_bootstrap():
+    agent = _td3(target_noise=0.0)
+    _constant_actor(agent.actor_target, 0.5)
+    y = agent._target(_batch([1.0, 1.0], terminated=[1.0, 0.0]), torch.zeros(2, 1))
+    torch.testing.assert_close(y, torch.tensor([1.0, 1.0 + 0.99 * 0.5]))
+
+
+def test_twin_critics_bootstrap_from_the_smaller():
+    agent = _td3(target_noise=0.0)
+    _q_equals_action(agent.critic_target, offsets=(0.7, -0.4))  # Q_1 = a + 0.7, Q_2 = a - 0.4
+    _constant_actor(agent.actor_target, 0.5)
+    y = agent._target(_batch([0.0]), torch.zeros(1, 1))
+    assert y.item() == pytest.approx(0.99 * (0.5 - 0.4), abs=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["episodic", "vmin"])
+def test_lower_bounds_raise_the_target(kind):
+    agent = _td3(target_noise=0.0, lower_bound=kind, v_min=-0.2)
+    _constant_actor(agent.actor_target, -0.9)  # y = r + 0.99 * -0.9
+    b = _batch([-1.0, 2.0], rtg=[0.25, 0.25])
+    y = agent._target(b, torch.zeros(2, 1))
+    floor = 0.25 if kind == "episodic" else -0.2
+    raw = torch.tensor([-1.0 - 0.891, 2.0 - 0.891])
+    torch.testing.assert_close(y, torch.maximum(raw, torch.tensor(floor)))  # the first is raised, not the second
+    assert y[0].item() == pytest.approx(floor)
+
+
+def test_sac_target_carries_the_entropy_term_by_hand():
+    cfg = resolve("sac", "Pendulum-v1", {"hidden": (4,)})
+    agent = build_agent(cfg, 3, 1)
+    _q_equals_action(agent.critic_target, offsets=(0.3, 0.1))
+    b = _batch([0.5, -0.5])
+    eps = torch.tensor([[0.2], [-1.0]])
+    alpha = torch.tensor(0.4)
+    a_next, logp = agent.actor.sample(b.next_obs, eps)
+    want = b.reward + cfg.gamma * (a_next[:, 0] + 0.1 - 0.4 * logp)
+    torch.testing.assert_close(agent._target(b, alpha, eps), want)
+    # a terminal transition: the reward alone, neither Q' nor the entropy term
+    bt = b._replace(terminated=torch.tensor([1.0, 1.0]))
+    torch.testing.assert_close(agent._target(bt, alpha, eps), bt.reward)
+
+
+def test_sac_actor_objective_is_alpha_log_pi_minus_min_q():
+    cfg = resolve("sac", "Pendulum-v1", {"hidden": (4,)})
+    agent = build_agent(cfg, 3, 1)
+    _q_equals_action(agent.critic, offsets=(0.3, -0.2))
+    obs = torch.zeros(2, 3)
+    act, logp = agent.actor.sample(obs, torch.tensor([[0.5], [-0.5]]))
+    got = agent.actor_loss(obs, act, logp, torch.tensor(0.25))
+    want = (0.25 * logp - (act[:, 0] - 0.2)).mean()
+    torch.testing.assert_close(got, want)
+
+
+def test_deterministic_actor_objective_maximises_the_first_critic():
+    agent = _td3()
+    _q_equals_action(agent.critic, offsets=(0.3, -5.0))  # TD3's actor uses Q_1 only
+    _constant_actor(agent.actor, 0.4)
+    assert agent.actor_loss(torch.zeros(3, 3)).item() == pytest.approx(-(0.4 + 0.3), abs=1e-5)
+
+
+def test_polyak_update_by_hand():
+    online, target = torch.nn.Linear(1, 1), torch.nn.Linear(1, 1)
+    with torch.no_grad():
+        online.weight.fill_(1.0), online.bias.fill_(-2.0), target.weight.fill_(0.0), target.bias.fill_(2.0)
+    polyak_update(online, target, 0.25)
+    assert target.weight.item() == pytest.approx(0.25) and target.bias.item() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("compile_", [False, True])
+def test_policy_delay_and_polyak_in_the_update(compile_):
+    """TD3: the critic learns every update; the actor and both targets move every second one, by tau."""
+    cfg = resolve("td3", "Pendulum-v1", {"hidden": (8,), "batch_size": 4, "compile": compile_})
+    agent = build_agent(cfg, 3, 1)
+    b = random_batch(4)
+
+    def flat(m):
+        return torch.cat([p.detach().flatten() for p in m.parameters()]).clone()
+
+    a0, c0, ct0, at0 = flat(agent.actor), flat(agent.critic), flat(agent.critic_target), flat(agent.actor_target)
+    agent.update(b)  # update 1: critic only
+    assert torch.equal(flat(agent.actor), a0) and not torch.equal(flat(agent.critic), c0)
+    assert torch.equal(flat(agent.critic_target), ct0) and torch.equal(flat(agent.actor_target), at0)
+    c1 = flat(agent.critic)
+    agent.update(b)  # update 2: critic, actor, then the targets by tau
+    assert not torch.equal(flat(agent.actor), a0)
+    c2, a2 = flat(agent.critic), flat(agent.actor)
+    torch.testing.assert_close(flat(agent.critic_target), ct0 + cfg.tau * (c2 - ct0))
+    torch.testing.assert_close(flat(agent.actor_target), at0 + cfg.tau * (a2 - at0))
+    assert not torch.equal(c1, c2)
