@@ -26,9 +26,10 @@ from qbins.config import Config, load_config, resolve
 from qbins.envs import announce_import, make_env
 from qbins.errors import QbinsError
 from qbins.evaluation import evaluate_agent
-from qbins.training import TEST_SEED_OFFSET, load_into, load_torch
+from qbins.training import RESUME_FILE, TEST_SEED_OFFSET, load_into, load_torch
 from qbins.training import train as _train
 from qbins.training import train_population as _train_population
+from qbins.training.rundir import reopen_finished_run
 
 
 @dataclass
@@ -194,16 +195,47 @@ def train_population(
     ]
 
 
-def resume(run_dir: str | Path, progress: bool | None = False) -> Run:
-    """Continue a killed run from its last periodic checkpoint (``run_dir/resume.pt``); the
-    finished run is bit-identical to one that was never interrupted (timings aside)."""
+def resume(run_dir: str | Path, progress: bool | None = False, *, steps: int | None = None) -> Run:
+    """Continue a killed run from its last checkpoint (``run_dir/resume.pt``); the finished run is
+    bit-identical to one that was never interrupted (timings aside).
+
+    ``steps``: a new step budget. A finished run (one that kept its ``resume.pt``, ``keep_resume``)
+    is extended to ``steps`` in all with its replay buffer, optimisers, RNG streams and schedules,
+    like SB3's ``learn(..., reset_num_timesteps=False)``: extending a 2,000-step run to 4,000 gives
+    the 4,000-step run bit for bit, unless something in its config was decided for the earlier
+    budget (``compile="auto"``, which is then kept and said)."""
     path = Path(run_dir)
     if not path.is_dir():
         raise QbinsError(f"run directory {str(path)!r} does not exist")
-    if (path / "summary.json").is_file():
-        raise QbinsError(f"run directory {str(path)!r} holds a finished run: nothing to resume")
     cfg = load_config(str(path / "config.json"))
     announce_import(cfg.env, str(path / "config.json"))
+    if steps is not None:
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise QbinsError(f"steps={steps!r} is invalid: give a positive integer step budget")
+        steps = int(steps)
+    if (path / "summary.json").is_file():
+        done = int(io.read_json(path / "summary.json").get("total_steps", cfg.steps))
+        if steps is None:
+            raise QbinsError(
+                f"run directory {str(path)!r} holds a finished run of {done:,} steps: nothing to resume; "
+                f"to train it on, give a larger budget (qbins train --resume {str(path)!r} --steps N, or "
+                "qbins.resume(run_dir, steps=N))"
+            )
+        if steps <= done:
+            raise QbinsError(f"steps={steps:,} does not extend {str(path)!r}: it has trained {done:,} steps already")
+        if not (path / RESUME_FILE).is_file():
+            raise QbinsError(
+                f"cannot extend {str(path)!r}: its {RESUME_FILE} was not kept when it finished (keep_resume=false, "
+                f"or a run from before qbins kept it): train a new run with steps={steps:,}"
+            )
+        if cfg.episodes and done < cfg.steps:
+            raise QbinsError(
+                f"cannot extend {str(path)!r} with more steps: it ended on its episode budget (episodes={cfg.episodes})"
+            )
+        reopen_finished_run(path)
+    if steps is not None and steps != cfg.steps:
+        cfg = cfg.replace(steps=steps)
+        io.write_json(path / "config.json", cfg.to_dict())
     summary, trained = _train(cfg, path, progress=progress, resume=True)
     return Run(cfg, trained, summary, path)
 

@@ -80,6 +80,7 @@ class ReplayBuffer:
         """The stored transitions (only the filled part) and the ring pointer, for resume checkpoints."""
         n = self.size
         return {
+            "capacity": self.capacity,
             "ptr": self.ptr,
             "size": n,
             "episode_rewards": list(self._episode_rewards),
@@ -87,12 +88,23 @@ class ReplayBuffer:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        n = int(state["size"])
+        """Load a ``state_dict``; into a larger buffer too (a run extended to more steps, whose buffer
+        was sized to its earlier budget), as long as the saved ring never overwrote a transition:
+        the transitions then sit in order from slot 0, as in a buffer that had been larger all along."""
+        n, ptr = int(state["size"]), int(state["ptr"])
+        saved_capacity = int(state.get("capacity", self.capacity))
         if n > self.capacity:
             raise ValueError(f"buffer state holds {n} transitions, more than the capacity {self.capacity}")
+        if saved_capacity != self.capacity:
+            if ptr != n % saved_capacity:  # it wrapped: its oldest transitions are gone, the order is rotated
+                raise ValueError(
+                    f"a replay buffer that wrapped (capacity {saved_capacity}) cannot be loaded into one of "
+                    f"capacity {self.capacity}"
+                )
+            ptr = n % self.capacity
         for k in Batch._fields:
             getattr(self, k)[:n] = state[k].to(self.device)
-        self.ptr, self.size = int(state["ptr"]), n
+        self.ptr, self.size = ptr, n
         self._episode_rewards = list(state["episode_rewards"])
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:

@@ -22,7 +22,7 @@ def _train(args: argparse.Namespace) -> int:
     from qbins.envs import dims, make_env
 
     if args.resume is not None:
-        run = api.resume(args.resume, progress=True)
+        run = api.resume(args.resume, progress=True, steps=args.steps)
         print(summary_lines(run.summary, args.resume))
         return 0
     overrides = parse_sets(args.set)
@@ -285,7 +285,13 @@ def _add_train(sub) -> None:
     t.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default cpu)")
     t.add_argument("--dry-run", action="store_true", help="print the networks and parameter counts, do not train")
     t.add_argument("--force", action="store_true", help="overwrite a run already in --out")
-    t.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run from its last checkpoint")
+    t.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        default=None,
+        help="continue a killed run from its last checkpoint; with --steps N, extend a run (finished or not) to N "
+        "steps in all",
+    )
     t.add_argument("--config", default=None, help="start from a config.json (then --agent, --env, --set override it)")
     t.set_defaults(func=_train)
 

@@ -63,6 +63,16 @@ class Config:
     checkpoint_every: int = _f(
         10_000, "save everything needed to resume the run every N steps, at the next episode end (0: never)"
     )
+    keep_resume: bool = _f(
+        True,
+        "keep resume.pt when the run finishes (networks, optimisers, replay buffer, RNG streams), so that "
+        "`qbins train --resume DIR --steps N` can extend it; false deletes it (it holds the whole replay buffer)",
+    )
+    wandb: str = _f(
+        "",
+        'Weights & Biases project to log the run to (pip install -e ".[wandb]"): the scalars TensorBoard gets, '
+        "the config and the summary; a study logs each run as its own W&B run in one group ('': off)",
+    )
     threads: int = _f(
         0,
         "torch intra-op threads (0: the CPUs divided among the qbins trainers running when the run starts, kept for "
@@ -138,6 +148,9 @@ class Config:
             value = getattr(self, f.name)
             if isinstance(value, float) and not math.isfinite(value):
                 raise QbinsError(f"{f.name}={value} is invalid: must be a finite number")
+        bad = sorted(set(self.wandb) & set(WANDB_FORBIDDEN))
+        if bad:
+            raise QbinsError(f"wandb={self.wandb!r} is invalid: a W&B project name cannot contain {' '.join(bad)}")
         if not 0 <= self.seed <= MAX_SEED:
             raise QbinsError(f"seed={self.seed} is invalid: allowed 0 <= seed <= {MAX_SEED} (2**32 - 1)")
         positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics", "updates_per_step"]
@@ -195,6 +208,7 @@ class Config:
 
 
 MAX_SEED = 2**32 - 1
+WANDB_FORBIDDEN = "/\\#?%:"  # characters a W&B project name cannot hold
 
 
 @functools.cache

@@ -72,3 +72,29 @@ def random_batch(n: int, obs_dim: int = 3, act_dim: int = 1, seed: int = 0):
         torch.zeros(n),
         torch.full((n,), -math.inf),
     )
+
+
+# summary keys that time the run or the machine, not what it learned
+TIMING = {"wall_time_s", "train_steps_per_s", "learn_steps_per_s", "train_time_per_episode_s", "compile_time_s"}
+TIMING |= {"load_avg", "runnable_avg", "load_samples"}  # the machine's load while the run ran, not the run
+TIMING |= {"qbins_version"}  # names the checkout's HEAD, which a commit beside the test can move between runs
+
+
+def assert_same_run(ref, run, skip=()):
+    """Two run directories hold the same run: weights, metrics.csv and summary.json (timings and ``skip`` aside)."""
+    import pandas as pd
+    import torch
+
+    from qbins import io
+
+    a, b = torch.load(ref / "checkpoint.pt", weights_only=True), torch.load(run / "checkpoint.pt", weights_only=True)
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for k in a["state_dict"]:
+        assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
+    ma, mb = (pd.read_csv(d / "metrics.csv") for d in (ref, run))
+    ma, mb = (m[~m.metric.isin(["episode_time_s", "train_time_s"])].drop(columns="wall_time_s") for m in (ma, mb))
+    pd.testing.assert_frame_equal(ma.reset_index(drop=True), mb.reset_index(drop=True))
+    sa, sb = io.read_json(ref / "summary.json"), io.read_json(run / "summary.json")
+    assert {k: v for k, v in sa.items() if k not in TIMING | set(skip)} == {
+        k: v for k, v in sb.items() if k not in TIMING | set(skip)
+    }

@@ -213,8 +213,8 @@ def test_a_seed_that_stops_first_never_decides_the_others_actor_updates(tmp_path
 def test_a_population_layout_never_leaves_a_worker_idle():
     from qbins.study.runner import group_populations
 
-    def sizes(agents, population, workers):
-        specs = expand(envs=["Pendulum-v1"], agents=agents, seeds=tuple(range(1, 9)), sets=TINY)
+    def sizes(agents, population, workers, seeds=8):
+        specs = expand(envs=["Pendulum-v1"], agents=agents, seeds=tuple(range(1, seeds + 1)), sets=TINY)
         groups = group_populations(specs, population, workers)
         assert sorted(s.name for g in groups for s in g) == sorted(s.name for s in specs)  # every run, once
         assert all(len({(s.env, s.label) for s in g}) == 1 for g in groups)  # one (task, agent) each
@@ -222,6 +222,48 @@ def test_a_population_layout_never_leaves_a_worker_idle():
 
     assert sizes(["ce"], 8, 1) == [8]
     assert sizes(["ce"], 8, 2) == [4, 4]  # one population per core, not one population of 8 beside an idle core
-    assert sizes(["ce"], 3, 2) == [2, 3, 3]  # as even as the size allows
+    assert sizes(["ce"], 3, 2) == [2, 2, 2, 2]  # one size for all (3 + 3 + 2 would make seeds 7-8 differ)
+    assert sizes(["ce"], 4, 2, seeds=30) == [3] * 10
+    assert sizes(["ce"], 4, 2, seeds=7) == [3, 4]  # no size from 2 to 4 divides 7: as even as it can be
     assert sizes(["ce"], 8, 16) == [1] * 8  # more cores than seeds: single-seed runs
     assert sizes(["ce", "sac"], 8, 2) == [8, 8]  # two populations already fill two cores
+
+
+def test_unequal_populations_are_named():
+    from qbins.study.runner import group_populations, unequal_populations
+
+    ce = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=tuple(range(1, 8)), sets=TINY)
+    sac = expand(envs=["Pendulum-v1"], agents=["sac"], seeds=(1, 2, 3, 4), sets=TINY)
+    [line] = unequal_populations(group_populations(ce + sac, 4, 2))  # ce: 4 + 3; sac: 4
+    assert line.startswith("Pendulum-v1/ce: populations of 4, 3 seeds (a seed's numbers depend on its population")
+
+
+def test_a_population_with_ragged_episodes_checkpoints_on_time_and_resumes_bit_identical(tmp_path, monkeypatch):
+    """Seed 2's episodes last 50 steps, seed 1's 200: the population checkpoints every 70 steps
+    mid-episode (it used to wait for a step where both episodes end, 200 here), and resumes exactly."""
+    import qbins.training.loop as loop
+
+    env = "tests.faulty_envs:ShortPendulum-v0"
+    cfgs = [cfg(seed=s, env=env, steps=400, checkpoint_every=70) for s in (1, 2)]
+    train_population(cfgs, [tmp_path / "u1", tmp_path / "u2"], progress=False)
+    real, at = loop._update_step, []
+    real_save = loop.save_resume
+
+    def watch(out, cfg, state, *a, **kw):
+        at.append(state.step)
+        real_save(out, cfg, state, *a, **kw)
+
+    def interrupt(active, members, population):
+        if active[0].state.step == 250:
+            raise KeyboardInterrupt
+        real(active, members, population)
+
+    monkeypatch.setattr(loop, "save_resume", watch)
+    monkeypatch.setattr(loop, "_update_step", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train_population(cfgs, [tmp_path / "r1", tmp_path / "r2"], progress=False)
+    assert at == [70, 70, 140, 140, 210, 210]
+    monkeypatch.setattr(loop, "_update_step", real)
+    train_population(cfgs, [tmp_path / "r1", tmp_path / "r2"], progress=False, resume=True)
+    assert_same_run(tmp_path / "u1", tmp_path / "r1")
+    assert_same_run(tmp_path / "u2", tmp_path / "r2")

@@ -23,7 +23,7 @@ from qbins.errors import QbinsError
 from qbins.study import expand, run_study
 from qbins.study.runner import run_one
 from qbins.training import DivergedError
-from tests.helpers import TINY_RUN, cli_sets, study_cmd
+from tests.helpers import TINY_RUN, assert_same_run, cli_sets, study_cmd
 
 TINY = {**TINY_RUN, "steps": 300}
 QBINS = [sys.executable, "-m", "qbins.cli"]
@@ -325,11 +325,6 @@ def test_paired_test_edge_cases_say_the_real_reason():
 
 
 # --- 11. exact resume of a killed run -------------------------------------------------------------
-TIMING = {"wall_time_s", "train_steps_per_s", "learn_steps_per_s", "train_time_per_episode_s", "compile_time_s"}
-TIMING |= {"load_avg", "runnable_avg", "load_samples"}  # the machine's load while the run ran, not the run
-TIMING |= {"qbins_version"}  # names the checkout's HEAD, which a commit beside the test can move between runs
-
-
 def _killed_and_resumed(tmp_path, agent, compile_, extra=None):
     sets = {**TINY_RUN, "steps": 1400, "checkpoint_every": 300, "threads": 1, "compile": compile_, "eval_every": 400}
     sets |= extra or {}
@@ -353,28 +348,16 @@ def _killed_and_resumed(tmp_path, agent, compile_, extra=None):
     return ref, run
 
 
-def _assert_identical(ref, run):
-    a, b = torch.load(ref / "checkpoint.pt", weights_only=True), torch.load(run / "checkpoint.pt", weights_only=True)
-    assert a["state_dict"].keys() == b["state_dict"].keys()
-    for k in a["state_dict"]:
-        assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
-    ma, mb = (pd.read_csv(d / "metrics.csv") for d in (ref, run))
-    ma, mb = (m[~m.metric.isin(["episode_time_s", "train_time_s"])].drop(columns="wall_time_s") for m in (ma, mb))
-    pd.testing.assert_frame_equal(ma.reset_index(drop=True), mb.reset_index(drop=True))
-    sa, sb = io.read_json(ref / "summary.json"), io.read_json(run / "summary.json")
-    assert {k: v for k, v in sa.items() if k not in TIMING} == {k: v for k, v in sb.items() if k not in TIMING}
-
-
 @pytest.mark.parametrize("agent", ["ce", "sac"])
 def test_sigkilled_run_resumes_bit_identical(tmp_path, agent):
-    _assert_identical(*_killed_and_resumed(tmp_path, agent, False))
+    assert_same_run(*_killed_and_resumed(tmp_path, agent, False))
 
 
 def test_sigkilled_run_with_obs_norm_and_reward_scale_resumes_bit_identical(tmp_path):
     """The running observation and return statistics go into resume.pt: the resumed run equals the whole one."""
     extra = {"obs_norm": True, "support": "scaled", "updates_per_step": 2}
     ref, run = _killed_and_resumed(tmp_path, "sac_ce", False, extra)
-    _assert_identical(ref, run)
+    assert_same_run(ref, run)
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     assert ckpt["extra_state"]["reward_stats"]["stats"]["count"] == 1400 and "obs_mean" in ckpt["state_dict"]
 
@@ -382,7 +365,7 @@ def test_sigkilled_run_with_obs_norm_and_reward_scale_resumes_bit_identical(tmp_
 @pytest.mark.slow
 @pytest.mark.parametrize("agent", ["ce", "sac"])
 def test_sigkilled_compiled_run_resumes_bit_identical(tmp_path, agent):
-    _assert_identical(*_killed_and_resumed(tmp_path, agent, True))
+    assert_same_run(*_killed_and_resumed(tmp_path, agent, True))
 
 
 def test_resume_errors(train_tiny, tmp_path):

@@ -57,7 +57,9 @@ def test_a_run_started_ignoring_sigint_keeps_ignoring_it(tmp_path):
     p = _train(env, tmp_path / "run", str(tmp_path / "m"), started=in_the_background)
     assert (tmp_path / "m").exists(), "the env did not send its SIGINT"
     assert p.returncode == 0 and "interrupted" not in p.stderr, p.stderr
-    assert (tmp_path / "run" / "summary.json").is_file() and not (tmp_path / "run" / "resume.pt").exists()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    kept = torch.load(tmp_path / "run" / "resume.pt", weights_only=True)  # kept at the end, not written at the signal
+    assert kept["loop"]["step"] == summary["total_steps"] > 150
 
 
 def test_support_auto_is_refused_for_agents_without_a_support():
@@ -271,15 +273,15 @@ def test_importing_a_users_module_is_said(tmp_path):
     )
 
 
-def test_the_readme_example_of_a_users_own_loop_runs():
+def test_the_docs_example_of_a_users_own_loop_runs():
     import re
     from pathlib import Path
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "usage.md").read_text()
     [block] = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "CategoricalCritic(" in b]
     assert len(block.strip().splitlines()) <= 40
     namespace: dict = {}
-    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 (our own README)
+    exec(compile(block, "docs/usage.md", "exec"), namespace)  # noqa: S102 (our own docs)
     q = namespace["critic"].q_value(namespace["o"], namespace["actor"](namespace["o"]))
     assert torch_isfinite(q)
 

@@ -72,6 +72,7 @@ def run_population(specs: list[RunSpec], out: str) -> list[dict[str, Any]]:
             results[i] = _record_failure(path, _error(e))
     if todo:
         cfgs, paths = [t[2] for t in todo], [t[3] for t in todo]
+        group = Path(out).resolve().name  # each run its own W&B run, the study's runs one group (wandb=PROJECT)
         outcome, resumed = None, False
         try:
             resumable = all(
@@ -82,7 +83,8 @@ def run_population(specs: list[RunSpec], out: str) -> list[dict[str, Any]]:
                 for p in paths:
                     (p / "error.json").unlink(missing_ok=True)
                 try:
-                    outcome, resumed = train_population(cfgs, paths, progress=False, resume=True), True
+                    outcome = train_population(cfgs, paths, progress=False, resume=True, wandb_group=group)
+                    resumed = True
                 except QbinsError as e:  # an unreadable checkpoint, or checkpoints at different steps
                     if "cannot load" not in str(e) and "cannot resume" not in str(e):
                         raise
@@ -90,7 +92,7 @@ def run_population(specs: list[RunSpec], out: str) -> list[dict[str, Any]]:
                 for p in paths:
                     if p.exists():
                         shutil.rmtree(p)  # leftover of a killed or failed run: restart from scratch
-                outcome = train_population(cfgs, paths, progress=False)
+                outcome = train_population(cfgs, paths, progress=False, wandb_group=group)
         except Exception as e:  # the whole population failed (e.g. its update): every run records it
             tb = traceback.format_exc()
             for i, _spec, _cfg, path in todo:

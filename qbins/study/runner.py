@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import shutil
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,10 @@ def group_populations(specs: list[RunSpec], population: int, workers: int = 1) -
 
     The layout never leaves a worker idle that single-seed runs would use: while there are fewer
     populations than ``workers``, the populations are made smaller (8 seeds, ``--population 8``, 2
-    workers: two populations of 4, one per core), down to one seed each."""
+    workers: two populations of 4, one per core), down to one seed each. The populations of one
+    group have one size wherever a size of at least half the largest divides its seed count (8
+    seeds, ``--population 3``: four of 2, not 3 + 3 + 2), since a seed's numbers depend on its
+    population's size (matmul rounding); ``unequal_populations`` names the groups where they cannot."""
     if population < 1:
         raise QbinsError(f"--population {population} is invalid: must be a positive integer")
     groups: dict[tuple, list[RunSpec]] = {}
@@ -51,13 +55,28 @@ def group_populations(specs: list[RunSpec], population: int, workers: int = 1) -
         for g in groups.values():
             n = -(-len(g) // size)  # populations of this group
             even = -(-len(g) // n)  # as even as they can be: 8 seeds in 2 are 4 + 4, not 7 + 1
-            out += [g[k : k + even] for k in range(0, len(g), even)]
+            equal = next((s for s in range(even, (even - 1) // 2, -1) if len(g) % s == 0), even)
+            out += [g[k : k + equal] for k in range(0, len(g), equal)]
         return out
 
     size = population
     while size > 1 and len(split(size)) < workers:
         size -= 1
     return split(size)
+
+
+def unequal_populations(tasks: list[list[RunSpec]]) -> list[str]:
+    """One line per (task, label) whose populations differ in size (its seeds' numbers then depend on
+    which population they were in: rounding of differently shaped matmuls)."""
+    sizes: dict[str, list[int]] = {}
+    for g in tasks:
+        sizes.setdefault(f"{g[0].env}/{g[0].label}", []).append(len(g))
+    return [
+        f"{name}: populations of {', '.join(map(str, sorted(s, reverse=True)))} seeds (a seed's numbers depend on its "
+        "population's size, up to matmul rounding; a --population that divides the seed count makes them equal)"
+        for name, s in sizes.items()
+        if len(set(s)) > 1
+    ]
 
 
 @dataclass
@@ -176,6 +195,9 @@ def _run_locked(
     _write_index(out, rows, specs, previous)
     display = Display(len(specs), len(specs) - len(todo), progress)
     tasks = group_populations(todo, population, workers)
+    if progress is not False:
+        for line in unequal_populations(tasks):
+            print(f"qbins: note: {line}", file=sys.stderr, flush=True)
     stream = local(tasks, out, workers) if executor == "local" else ray_executor(tasks, out, workers, address)
     try:
         for spec, result, running in stream if todo else ():

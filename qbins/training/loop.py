@@ -35,7 +35,7 @@ from qbins.training.episodes import (
     updates,
 )
 from qbins.training.members import Member, episode_state, make_member, own_rng
-from qbins.training.recording import Progress, compile_time, sample_load, summarise
+from qbins.training.recording import Progress, compile_time, import_wandb, sample_load, summarise
 from qbins.training.rundir import checkpoint, load_into, write_run
 from qbins.training.state import Clock, load_resume, save_resume
 
@@ -92,6 +92,7 @@ def train(
     overwrite: bool = False,
     resume: bool = False,
     callbacks=(),
+    wandb_group: str | None = None,
 ) -> tuple[dict[str, Any], Any]:
     """Train ``cfg.agent`` on ``cfg.env`` for ``cfg.steps`` steps (or ``cfg.episodes`` episodes);
     write the run to ``out``. It is ``train_population([cfg], [out])``: a population of one.
@@ -101,7 +102,13 @@ def train(
     written to ``out/summary.json``, last and atomically. A run that fails raises.
     """
     [(result, agent)] = train_population(
-        [cfg], [out], progress=progress, overwrite=overwrite, resume=resume, callbacks=callbacks
+        [cfg],
+        [out],
+        progress=progress,
+        overwrite=overwrite,
+        resume=resume,
+        callbacks=callbacks,
+        wandb_group=wandb_group,
     )
     if isinstance(result, BaseException):
         raise result
@@ -116,6 +123,7 @@ def train_population(
     overwrite: bool = False,
     resume: bool = False,
     callbacks=(),
+    wandb_group: str | None = None,
 ) -> list[tuple[dict[str, Any] | BaseException, Any]]:
     """Train S seeds of one (task, agent) config in one process: a population.
 
@@ -127,7 +135,8 @@ def train_population(
     share its population (bit for bit among populations of one size; across sizes, up to the
     rounding of differently shaped matmul kernels). A seed that fails (e.g. diverges) stops
     alone. ``callbacks``: called at every seed's episode ends and evaluations
-    (``qbins.training.callbacks``). Returns ``(summary or the exception, agent)`` per seed, in order.
+    (``qbins.training.callbacks``). ``wandb_group``: the W&B group of the seeds' runs (``wandb``
+    names the project; a study passes its own name). Returns ``(summary or the exception, agent)`` per seed, in order.
     """
     cfgs = list(cfgs)
     outs = [None] * len(cfgs) if outs is None else [Path(o) if o is not None else None for o in outs]
@@ -142,6 +151,8 @@ def train_population(
     if len(set(seeds)) != len(seeds):
         raise QbinsError(f"a population's seeds must differ: got {seeds}")
     check_device_available(base.device)
+    if base.wandb:
+        import_wandb()  # missing: one line before anything is written
     callbacks = check_callbacks(callbacks)
     saved = [load_resume(c, o) if resume else None for c, o in zip(cfgs, outs)]
     if resume and len({s["loop"]["step"] for s in saved}) > 1:
@@ -154,13 +165,13 @@ def train_population(
     pinned = saved[0]["loop"].get("threads") if resume and base.threads == 0 else None
     threads = ThreadShare(pinned or base.threads)  # resumed with threads=0: the count it had when it saved
     try:
-        return _train(cfgs, outs, saved, threads, progress, overwrite, resume, callbacks)
+        return _train(cfgs, outs, saved, threads, progress, overwrite, resume, callbacks, wandb_group)
     finally:
         threads.close()
 
 
-def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool, callbacks=()):
-    members = [make_member(c, o, s, overwrite, resume) for c, o, s in zip(cfgs, outs, saved)]
+def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool, callbacks=(), group=None):
+    members = [make_member(c, o, s, overwrite, resume, group) for c, o, s in zip(cfgs, outs, saved)]
     for m in members:
         m.callbacks = callbacks
     first, cfg = members[0], cfgs[0]
@@ -191,6 +202,15 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
         population = PopulationUpdate([m.agent for m in members], compile=compiled)
     if progress is not False and cfg.compile == "auto" and not compiled:
         print(f"qbins: eager update: {compile_reason}", file=sys.stderr, flush=True)
+    if first.state.extended_from and cfg.compile == "auto" and progress is not False:
+        how = "compiled" if compiled else "eager"
+        print(
+            f"qbins: the {how} update was chosen by compile=auto for the earlier budget of "
+            f"{first.state.extended_from[0]:,} steps and is kept (the extended run continues as one run; "
+            "compile=true or false in a new run decides it for the whole budget)",
+            file=sys.stderr,
+            flush=True,
+        )
     seeds = ",".join(str(c.seed) for c in cfgs)
     label = f"{cfg.agent}/{cfg.env}/seed{seeds}" if len(cfgs) == 1 else f"{cfg.agent}/{cfg.env}/seeds {seeds}"
     compile_s = (lambda: population.compile_time_s) if population is not None else (lambda: compile_time(first.agent))
@@ -241,17 +261,23 @@ def _loop(members: list[Member], population, clock: Clock, extra, threads: Threa
             _guard(m, lambda m=m: _collect_step(m, clock))
         _update_step([m for m in active if m.result is None], members, population)
         running = [m for m in active if m.result is None]
-        save = bool(running) and all(m.ended and _checkpoint_due(m) for m in running)
+        due = bool(running) and all(_checkpoint_due(m) for m in running)
+        save = due and all(m.ended for m in running)
         for m in running:
             _guard(m, lambda m=m, save=save: _after_step(m, clock, save))
+        if due and not save and len(members) > 1:  # a population's episodes seldom end together: save mid-episode
+            _save_mid_episode([m for m in running if m.result is None], clock)
         bar.update(max(m.state.step for m in active), first.state.last_return, first.last_eval)
 
 
-def _interrupt(members: list[Member], clock: Clock, signum: int) -> Interrupted:
-    """Write every unfinished seed's resume.pt at the step it is at (mid-episode); the error to raise."""
-    saved = []
+def _save_mid_episode(members: list[Member], clock: Clock) -> None:
+    """Each seed's resume.pt at this step, its episode unfinished (the resumed run replays it).
+
+    A single run checkpoints at an episode end; a population's seeds end their episodes on different
+    steps (varying lengths), so waiting for a step where all of them do would lose far more work
+    than their single runs lose, and the seeds of a population must resume at one step."""
     for m in members:
-        if m.result is None and m.out is not None:
+        if m.out is not None:
             m.state.last_checkpoint = m.state.step
             _guard(
                 m,
@@ -259,8 +285,19 @@ def _interrupt(members: list[Member], clock: Clock, signum: int) -> Interrupted:
                     m.out, m.cfg, m.state, clock, m.agent, m.buffer, m.env, m.sampler, episode_state(m)
                 ),
             )
+
+
+def _interrupt(members: list[Member], clock: Clock, signum: int) -> Interrupted:
+    """Write every unfinished seed's resume.pt at the step it is at (mid-episode); the error to raise."""
+    saved = []
+    running = [m for m in members if m.result is None and m.out is not None]
+    _save_mid_episode(running, clock)
+    for m in running:
+        if m.result is None:
             if m.tb is not None:
                 m.tb.flush()
+            if m.wb is not None:  # the resumed run continues this W&B run (its id is in resume.pt)
+                m.wb.finish(exit_code=128 + signum)
             saved.append(m.out)
     return Interrupted(signum, max(m.state.step for m in members), saved)
 
@@ -276,6 +313,8 @@ def _guard(m: Member, fn) -> None:
             env.close()
         if m.tb is not None:
             m.tb.close()
+        if m.wb is not None:
+            m.wb.finish(exit_code=1)
 
 
 def _checkpoint_due(m: Member) -> bool:
@@ -373,21 +412,28 @@ def _finish(m: Member, clock: Clock, extra: dict[str, Any]) -> None:
 
     def finish() -> None:
         cfg, agent = m.cfg, m.agent
+        if m.out is not None and cfg.keep_resume:  # before the final test: an extension continues from here
+            save_resume(m.out, cfg, m.state, clock, agent, m.buffer, m.env, m.sampler, episode_state(m))
         if m.ep.length:
             m.state.train_time_s += clock.now() - m.ep.start_s
         summary = summarise(cfg, m.state, clock, agent, m.eval_env)
         summary.update(**extra, precision_used=agent.precision)
         if m.stopped_by is not None:
             summary["stopped_by_callback"] = m.stopped_by
+        if m.state.extended_from:
+            summary["extended_from_steps"] = list(m.state.extended_from)
         if agent.precision != cfg.precision:
             summary["warnings"] = [*summary.get("warnings", []), agent.precision_reason]
         m.env.close()
         m.eval_env.close()
         m.final = checkpoint(agent, cfg)
         if m.out is not None:
-            write_run(m.out, m.state.rows, summary, m.final)
+            write_run(m.out, m.state.rows, summary, m.final, keep_resume=cfg.keep_resume)
         if m.tb is not None:
             m.tb.close()
+        if m.wb is not None:
+            m.wb.summary.update(summary)
+            m.wb.finish()
         m.result = summary
 
     _guard(m, finish)

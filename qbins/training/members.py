@@ -18,7 +18,7 @@ from qbins.config import Config
 from qbins.envs import dims, make_env
 from qbins.errors import QbinsError
 from qbins.training.episodes import Episode, check_can_update, step_bound
-from qbins.training.recording import Recorder, tb_writer
+from qbins.training.recording import Recorder, tb_writer, wandb_run
 from qbins.training.rundir import load_into, prepare_run_dir
 from qbins.training.state import LoopState, get_torch_rng, seed_everything, set_rng_state, set_torch_rng
 
@@ -39,6 +39,7 @@ class Member:
     obs: Any = None
     record: Any = None
     tb: Any = None
+    wb: Any = None  # its W&B run (``wandb``), or None
     ep: Episode | None = None
     rng: torch.Tensor | None = None  # its torch RNG state while other seeds draw (populations only)
     ended: bool = False  # its episode ended at this step
@@ -76,7 +77,9 @@ def _swapped_rng(m: Member):
         m.rng = get_torch_rng(m.cfg.device)
 
 
-def make_member(cfg: Config, out: Path | None, saved, overwrite: bool, resume: bool) -> Member:
+def make_member(
+    cfg: Config, out: Path | None, saved, overwrite: bool, resume: bool, wandb_group: str | None = None
+) -> Member:
     seed_everything(cfg.seed)
     env, eval_env = make_env(cfg.env, seed=cfg.seed), make_env(cfg.env)
     obs_dim, act_dim = dims(env)
@@ -106,7 +109,10 @@ def make_member(cfg: Config, out: Path | None, saved, overwrite: bool, resume: b
     elif out is not None:
         io.write_json(out / "config.json", cfg.to_dict())
     m.tb = tb_writer(out, purge_step=m.state.step + 1 if saved is not None else None)
-    m.record = Recorder(m.state.rows, m.tb)
+    m.wb = wandb_run(cfg, out, wandb_group, m.state.wandb_id)
+    if m.wb is not None:
+        m.state.wandb_id = m.wb.id
+    m.record = Recorder(m.state.rows, m.tb, m.wb)
     if m.saved_episode is None:
         agent.reset_noise()  # (a resumed episode keeps its OU state, saved with the agent)
     m.rng = get_torch_rng(cfg.device)  # its torch stream as its single run has it: seeded, then drawn by init

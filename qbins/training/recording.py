@@ -15,6 +15,7 @@ import pandas as pd
 import torch
 
 from qbins.config import Config
+from qbins.errors import QbinsError
 from qbins.evaluation import (
     code_version,
     cpu_flags,
@@ -124,17 +125,53 @@ def tb_writer(out: Path | None, purge_step: int | None = None):
     return SummaryWriter(str(out / "tb"), purge_step=purge_step)
 
 
-class Recorder:
-    """Metric rows (for metrics.csv) and their TensorBoard mirror."""
+def import_wandb():
+    """The ``wandb`` module, or one QbinsError saying how to install it."""
+    try:
+        import wandb
+    except ImportError:
+        raise QbinsError(
+            'the wandb setting needs Weights & Biases: pip install -e ".[wandb]" (or pip install wandb)'
+        ) from None
+    return wandb
 
-    def __init__(self, rows: list[dict[str, Any]], tb):
-        self.rows, self.tb = rows, tb
+
+def wandb_run(cfg: Config, out: Path | None, group: str | None = None, run_id: str | None = None):
+    """The run's W&B run in project ``cfg.wandb`` (None when that is empty): named after its run
+    directory within a study (``group``: the study), else agent/env/seed; its files under ``out/wandb``.
+    ``run_id``: the W&B run of a resumed run, continued."""
+    if not cfg.wandb:
+        return None
+    wandb = import_wandb()
+    name = (
+        "/".join(out.parts[-3:]) if group is not None and out is not None else f"{cfg.agent}/{cfg.env}/seed{cfg.seed}"
+    )
+    return wandb.init(
+        project=cfg.wandb,
+        name=name,
+        group=group,
+        config=cfg.to_dict(),
+        dir=str(out) if out is not None else None,
+        id=run_id,
+        resume="allow" if run_id else None,
+        reinit="create_new",
+        settings=wandb.Settings(console="off"),
+    )
+
+
+class Recorder:
+    """Metric rows (for metrics.csv) and their TensorBoard and W&B mirrors (``split/metric`` at the env step)."""
+
+    def __init__(self, rows: list[dict[str, Any]], tb, wb=None):
+        self.rows, self.tb, self.wb = rows, tb, wb
 
     def __call__(self, split: str, step: int, episode: int, wall: float, metrics: dict[str, float]) -> None:
         for k, v in metrics.items():
             self.rows.append(dict(split=split, step=step, episode=episode, wall_time_s=wall, metric=k, value=float(v)))
             if self.tb is not None:
                 self.tb.add_scalar(f"{split}/{k}", v, step)
+        if self.wb is not None:
+            self.wb.log({f"{split}/{k}": float(v) for k, v in metrics.items()}, step=step)
 
 
 def sample_load(state: LoopState) -> None:

@@ -18,7 +18,7 @@ RESUME_FILE = "resume.pt"
 METRIC_COLUMNS = ["split", "step", "episode", "wall_time_s", "metric", "value"]
 
 
-RUN_FILES = ("config.json", "summary.json", "metrics.csv", "checkpoint.pt", RESUME_FILE, "tb", "error.json")
+RUN_FILES = ("config.json", "summary.json", "metrics.csv", "checkpoint.pt", RESUME_FILE, "tb", "wandb", "error.json")
 
 
 def prepare_run_dir(out: Path, overwrite: bool) -> None:
@@ -39,12 +39,23 @@ def prepare_run_dir(out: Path, overwrite: bool) -> None:
         shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
-def write_run(out: Path, rows: list[dict[str, Any]], summary: dict[str, Any], ckpt: dict[str, Any]) -> None:
-    """The run's files; summary.json last (its presence means the run finished)."""
+def write_run(
+    out: Path, rows: list[dict[str, Any]], summary: dict[str, Any], ckpt: dict[str, Any], keep_resume: bool = False
+) -> None:
+    """The run's files; summary.json last (its presence means the run finished). ``keep_resume``:
+    keep ``resume.pt`` (written at the final step, so the run can be extended); else delete it."""
     io.write_csv(out / "metrics.csv", pd.DataFrame(rows, columns=METRIC_COLUMNS))
     io.write_torch(out / "checkpoint.pt", ckpt)
     io.write_json(out / "summary.json", summary)
-    (out / RESUME_FILE).unlink(missing_ok=True)  # the run is finished: its resume state is not needed
+    if not keep_resume:
+        (out / RESUME_FILE).unlink(missing_ok=True)
+
+
+def reopen_finished_run(out: Path) -> None:
+    """Make a finished run an unfinished one again, to extend it from its kept ``resume.pt``:
+    summary.json first (its absence means unfinished), then the final files the extension rewrites."""
+    for name in ("summary.json", "checkpoint.pt", "metrics.csv"):
+        (out / name).unlink(missing_ok=True)
 
 
 def own_copy(obj):

@@ -41,6 +41,8 @@ class LoopState:
     compile_reason: str | None = None
     precision: str | None = None
     threads: int | None = None  # torch threads when the resume point was written
+    wandb_id: str | None = None  # the run's W&B run (continued on resume)
+    extended_from: list[int] = field(default_factory=list)  # earlier step budgets of a run extended to more steps
     # how busy the machine was while the run learned, sampled at its episode ends (``machine_load``)
     load_samples: int = 0
     load_avg_sum: float = 0.0
@@ -129,8 +131,16 @@ def load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
     if out is None or not (out / RESUME_FILE).is_file():
         raise QbinsError(f"cannot resume {str(out)!r}: it has no {RESUME_FILE} (checkpoint_every=0, or killed early)")
     saved = load_torch(out / RESUME_FILE)
-    if Config.from_dict(saved["config"]) != cfg:
+    before = Config.from_dict(saved["config"])
+    if before.replace(steps=cfg.steps) != cfg:  # only the step budget may change (a run extended)
         raise QbinsError(f"cannot resume {str(out)!r}: its {RESUME_FILE} was written with another config")
+    at = int(saved["loop"]["step"])
+    if cfg.steps < at:
+        raise QbinsError(
+            f"cannot resume {str(out)!r} with steps={cfg.steps}: its {RESUME_FILE} is at step {at:,} already"
+        )
+    if before.steps != cfg.steps:
+        saved["loop"]["extended_from"] = [*saved["loop"].get("extended_from", []), before.steps]
     return saved
 
 
