@@ -145,11 +145,14 @@ class ThreadShare:
     """``threads=0`` (auto): this process's torch threads follow how many qbins trainers share the CPUs
     when the run starts.
 
-    Each training process holds an exclusive ``flock`` on its own file in one per-user directory;
-    ``refresh`` (once, when the run starts) counts the files still locked and sets
-    ``torch.set_num_threads(max(1, cpus // trainers))``, ``cpus`` being the CPUs this process may run
-    on (``taskset`` respected, capped at torch's default). The count is kept for the run's life and
-    its resume: one that changed mid-run would change the matmuls' rounding and so the run's numbers;
+    Each training process holds an exclusive ``flock`` on its own file in one per-user directory,
+    which holds its thread count when it was given one (``threads=N``: a study's workers) and 0
+    otherwise; ``refresh`` (once, when the run starts) reads the files still locked and sets
+    ``torch.set_num_threads(max(1, (cpus - fixed) // auto))``: ``cpus`` the CPUs this process may
+    run on (``taskset`` respected, capped at torch's default), ``fixed`` the threads of the trainers
+    that were given a count, ``auto`` the trainers that share the rest (this one included). A run
+    started beside a 2-worker study on 2 cores takes one thread, not two that spin-wait. The count
+    is kept for the run's life and its resume: one that changed mid-run would change the matmuls' rounding and so the run's numbers;
     it is in summary.json as ``torch_threads`` (pass it as ``threads=N`` to reproduce the run). A run
     started alone keeps every core; two started side by side each take half instead of spin-waiting
     on each other's threads (OpenMP busy-waits between parallel regions: on a 2-core machine two
@@ -161,7 +164,6 @@ class ThreadShare:
         self.file = None
         if self.fixed:
             torch.set_num_threads(threads)
-            return
         self.cpus = max(1, min(torch.get_num_threads(), len(os.sched_getaffinity(0))))
         self.dir = Path(directory or tempfile.gettempdir()) / f"qbins-trainers-{os.getuid()}"
         try:
@@ -170,32 +172,44 @@ class ThreadShare:
             self.dir.mkdir(parents=True, exist_ok=True)
             self.file = open(self.dir / f"{os.getpid()}-{id(self)}", "w")  # noqa: SIM115 (held for the run)
             fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self.file.write(str(threads if self.fixed else 0))
+            self.file.flush()
         except (OSError, ImportError):  # no flock (or a read-only temp dir): keep torch's default
             self.file = None
         self.refresh()
 
-    def trainers(self) -> int:
-        """qbins training processes holding a lock in the directory (this one included)."""
+    def others(self) -> list[int]:
+        """The thread counts of the qbins trainers holding a lock in the directory (this one included;
+        0 for a trainer that shares what the fixed ones leave)."""
         import fcntl
 
-        n = 0
+        counts = []
         for path in self.dir.iterdir():
             try:
                 with open(path) as fh:
-                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    try:
+                        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    except BlockingIOError:  # held: a live trainer
+                        text = fh.read().strip()
+                        counts.append(int(text) if text.isdigit() else 0)
+                        continue
                     fcntl.flock(fh, fcntl.LOCK_UN)
                 path.unlink(missing_ok=True)  # nobody holds it: a finished or killed trainer's file
-            except BlockingIOError:
-                n += 1
             except OSError:
                 continue
-        return max(n, 1)
+        return counts or [0]
+
+    def trainers(self) -> int:
+        """qbins training processes holding a lock in the directory (this one included)."""
+        return len(self.others())
 
     def refresh(self) -> int:
         """Set and return the thread count for the trainers running now."""
         if self.fixed or self.file is None:
             return torch.get_num_threads()
-        threads = max(1, self.cpus // self.trainers())
+        counts = self.others()
+        auto = max(1, sum(1 for c in counts if c == 0))
+        threads = max(1, (self.cpus - sum(counts)) // auto)
         if threads != torch.get_num_threads():
             torch.set_num_threads(threads)
         return threads
@@ -206,4 +220,5 @@ class ThreadShare:
             self.file.close()  # releases the lock
             path.unlink(missing_ok=True)
             self.file = None
-            torch.set_num_threads(self.cpus)
+            if not self.fixed:
+                torch.set_num_threads(self.cpus)

@@ -39,7 +39,10 @@ def test_functional_update_matches_eager(name):
     assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["ce", "td3", "sac"])
+# td3 and sac in the slow phase (each compiles twice, ~30 s on 2 cores): ce keeps the fast suite honest
+@pytest.mark.parametrize(
+    "name", ["ce", pytest.param("td3", marks=pytest.mark.slow), pytest.param("sac", marks=pytest.mark.slow)]
+)
 def test_compiled_update_matches_eager(name):
     eager, fn = pair(name, compile=True)
     assert_same(eager, fn, run(eager), run(fn), atol=1e-5)

@@ -29,9 +29,11 @@ EXTENDED_ONLY = ("extended_from_steps",)
     "agent, first, extra",
     [
         ("ce", 650, {}),  # ends mid-episode (Pendulum's episodes are 200 steps): the episode is replayed
-        ("sac", 600, {}),  # ends on an episode end
+        pytest.param("sac", 600, {}, marks=pytest.mark.slow),  # ends on an episode end
         # a buffer smaller than the budget (it wrapped), running statistics of observations and returns
-        ("sac_ce", 650, {"buffer_size": 300, "obs_norm": True, "support": "scaled"}),
+        pytest.param(
+            "sac_ce", 650, {"buffer_size": 300, "obs_norm": True, "support": "scaled"}, marks=pytest.mark.slow
+        ),
     ],
 )
 def test_extending_a_finished_run_equals_the_longer_run_from_the_start(tmp_path, agent, first, extra):

@@ -105,6 +105,37 @@ def test_thread_share_counts_live_trainers_only(tmp_path):
     assert not any(first.dir.iterdir()) and torch.get_num_threads() == min(cpus, first.cpus)
 
 
+def test_trainers_given_a_thread_count_leave_the_rest_to_the_others(tmp_path):
+    """A 2-worker study's runs (threads=1 each) beside a run with threads=0: it takes what they leave."""
+    before = torch.get_num_threads()
+    auto = ThreadShare(0, directory=str(tmp_path))
+    try:
+        fixed = ThreadShare(2, directory=str(tmp_path))  # registers itself, with its count
+        assert sorted(auto.others()) == [0, 2] and torch.get_num_threads() == 2
+        auto.cpus = 8  # as on an 8-core machine
+        assert auto.refresh() == 6  # (8 CPUs - 2 fixed threads) // 1 trainer sharing the rest
+        code = textwrap.dedent(
+            f"""
+            import fcntl, sys
+            fh = open({str(auto.dir / "other")!r}, "w")
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            fh.write("0"); fh.flush()
+            print("locked", flush=True)
+            sys.stdin.readline()
+            """
+        )
+        other = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert other.stdout.readline().strip() == "locked"
+        assert auto.refresh() == 3  # (8 - 2) // 2 trainers sharing
+        other.communicate("\n")
+        fixed.close()
+        auto.cpus = 3
+        assert auto.refresh() == 3 and fixed.file is None
+    finally:
+        auto.close()
+        torch.set_num_threads(before)
+
+
 def test_explicit_threads_are_never_changed(tmp_path):
     before = torch.get_num_threads()
     try:

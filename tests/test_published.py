@@ -137,6 +137,43 @@ def test_paper_task_scores_put_random_play_at_0_and_the_best_agent_at_1(tmp_path
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000
 
 
+def test_a_task_no_agent_separates_from_random_play_is_left_out_of_the_aggregates_and_named():
+    from types import SimpleNamespace
+
+    from qbins.analysis.aggregate import paper_task_scores, separation_p
+
+    # task L: agent a is far above random play; task N (as BipedalWalker in the paper study): both
+    # agents within random play's spread, a "best agent" 24 points up that is noise
+    runs = pd.DataFrame(
+        dict(
+            env=["L"] * 4 + ["N"] * 4,
+            label=["a", "a", "b", "b"] * 2,
+            seed=[1, 2] * 4,
+            eval_return_mean=[200.0, 220.0, 0.0, 10.0, -96.0, -104.0, -120.0, -110.0],
+        )
+    )
+    metrics = pd.DataFrame(
+        dict(
+            env=["L"] * 3 + ["N"] * 3,
+            split="train",
+            metric="return",
+            step=[10, 20, 30] * 2,
+            value=[-10.0, 0.0, 10.0, -90.0, -130.0, -140.0],
+        )
+    )
+    configs = pd.DataFrame(dict(env=["L", "N"], warmup_steps=[100, 100]))
+    scores, rule = paper_task_scores(SimpleNamespace(runs=runs, metrics=metrics, configs=configs))
+    assert set(scores.task) == {"L"}
+    p_n = separation_p(np.array([-96.0, -104.0]), np.array([-90.0, -130.0, -140.0]))
+    assert 0.05 < p_n < 1
+    assert rule.endswith(
+        f"Left out: N, where no agent's final returns are above random play's (one-sided Welch test, "
+        f"p < 0.05; N best p = {p_n:.2f})"
+    )
+    assert separation_p(np.array([5.0, 5.0]), np.array([1.0, 1.0])) == 0.0
+    assert separation_p(np.array([5.0]), np.array([1.0, 2.0])) == 1.0
+
+
 def _study_from_committed(tmp_path, runs: dict[str, list[int]]):
     """A study directory holding the committed MuJoCo runs of ``{label: seeds}`` (every task)."""
     import shutil

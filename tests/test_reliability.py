@@ -353,6 +353,7 @@ def test_sigkilled_run_resumes_bit_identical(tmp_path, agent):
     assert_same_run(*_killed_and_resumed(tmp_path, agent, False))
 
 
+@pytest.mark.slow  # ~40 s; the running statistics' resume is also checked by test_extend.py's sac_ce case
 def test_sigkilled_run_with_obs_norm_and_reward_scale_resumes_bit_identical(tmp_path):
     """The running observation and return statistics go into resume.pt: the resumed run equals the whole one."""
     extra = {"obs_norm": True, "support": "scaled", "updates_per_step": 2}

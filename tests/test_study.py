@@ -152,6 +152,7 @@ def test_cli_failed_run_exit_code(tmp_path):
     assert "seed_1" not in p.stderr.split("failed")[-1]
 
 
+@pytest.mark.slow  # ~45 s; test_reliability's SIGKILLed study covers the same path in the fast suite
 def test_sigkill_mid_study_then_resume(tmp_path):
     cmd = study_cmd(tmp_path, ["ce", "sac"], "1-3", 2, {**TINY, "steps": 600})
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)

@@ -162,14 +162,35 @@ def profile_figure(normalised: dict[str, np.ndarray], reps: int = 2000, seed: in
     return fig
 
 
-def random_returns(study) -> dict[str, float]:
-    """Per task, the mean return of the study's warm-up episodes: whole episodes played by the uniformly
-    random policy before any update (the 0 of the paper tasks' normalisation)."""
+def random_episodes(study) -> dict[str, np.ndarray]:
+    """Per task, the returns of the study's warm-up episodes: whole episodes played by the uniformly
+    random policy before any update."""
     m, c = study.metrics, study.configs
     warm = c.groupby("env").warmup_steps.min()
     ret = m[(m.split == "train") & (m.metric == "return")]
     ret = ret[ret.step <= ret.env.map(warm)]
-    return ret.groupby("env").value.mean().to_dict()
+    return {env: g.value.to_numpy(float) for env, g in ret.groupby("env")}
+
+
+def random_returns(study) -> dict[str, float]:
+    """Per task, the mean return of the study's warm-up episodes (the 0 of the paper tasks' normalisation)."""
+    return {env: float(v.mean()) for env, v in random_episodes(study).items()}
+
+
+SEPARATED_ALPHA = 0.05  # a task enters the aggregates when some agent beats random play at this level
+
+
+def separation_p(final_returns: np.ndarray, random: np.ndarray) -> float:
+    """One-sided Welch p-value that an agent's final returns (one per seed) lie above random play's
+    episode returns; 1.0 where either has fewer than 2 values or neither varies."""
+    from scipy import stats
+
+    a, b = np.asarray(final_returns, float), np.asarray(random, float)
+    if len(a) < 2 or len(b) < 2:
+        return 1.0
+    if a.std() == 0 and b.std() == 0:  # no spread: the test is undefined, the order is certain
+        return 0.0 if a.mean() > b.mean() else 1.0
+    return float(stats.ttest_ind(a, b, equal_var=False, alternative="greater").pvalue)
 
 
 def paper_task_scores(study, labels: tuple[str, ...] | None = None) -> tuple[pd.DataFrame, str]:
@@ -179,9 +200,16 @@ def paper_task_scores(study, labels: tuple[str, ...] | None = None) -> tuple[pd.
     if labels is not None:
         r = r[r.label.isin(labels)]
     scores = pd.DataFrame({"task": r.env, "label": r.label, "seed": r.seed, "value": r.eval_return_mean})
-    random = random_returns(study)
+    episodes = random_episodes(study)
+    random = {t: float(v.mean()) for t, v in episodes.items()}
     best = scores.groupby(["task", "label"]).value.mean().groupby("task").max().to_dict()
-    tasks = [t for t in best if t in random and best[t] > random[t]]
+    # a task no agent is separated from random play on has no scale: its "best agent" is noise
+    p = {
+        t: min(separation_p(g.value.to_numpy(), episodes[t]) for _, g in scores[scores.task == t].groupby("label"))
+        for t in best
+        if t in episodes
+    }
+    tasks = [t for t in best if t in p and p[t] < SEPARATED_ALPHA]
     rule = (
         "Scores normalised per task: 0 is the mean return of the study's random warm-up episodes ("
         + ", ".join(f"{t} {random[t]:,.1f}" for t in tasks)
@@ -189,4 +217,12 @@ def paper_task_scores(study, labels: tuple[str, ...] | None = None) -> tuple[pd.
         + ", ".join(f"{t} {best[t]:,.1f}" for t in tasks)
         + ")"
     )
+    left = [t for t in best if t not in tasks]
+    if left:
+        rule += (
+            f". Left out: {', '.join(left)}, where no agent's final returns are above random play's "
+            f"(one-sided Welch test, p < {SEPARATED_ALPHA}; "
+            + ", ".join(f"{t} best p = {p[t]:.2f}" if t in p else f"{t}: no random episodes" for t in left)
+            + ")"
+        )
     return normalise(scores[scores.task.isin(tasks)], random, best), rule
