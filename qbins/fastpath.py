@@ -152,7 +152,8 @@ class ThreadShare:
     run on (``taskset`` respected, capped at torch's default), ``fixed`` the threads of the trainers
     that were given a count, ``auto`` the trainers that share the rest (this one included). A run
     started beside a 2-worker study on 2 cores takes one thread, not two that spin-wait. The count
-    is kept for the run's life and its resume: one that changed mid-run would change the matmuls' rounding and so the run's numbers;
+    is kept for the run's life and its resume: one that changed mid-run would change the matmuls'
+    rounding and so the run's numbers;
     it is in summary.json as ``torch_threads`` (pass it as ``threads=N`` to reproduce the run). A run
     started alone keeps every core; two started side by side each take half instead of spin-waiting
     on each other's threads (OpenMP busy-waits between parallel regions: on a 2-core machine two
