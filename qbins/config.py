@@ -115,7 +115,7 @@ class Config:
     layer_norm: bool = _f(False, "LayerNorm before every hidden ReLU of every MLP (actor and critics)")
     support: Support = _f(
         "fixed",
-        "categorical support: fixed ([v_min, v_max]), auto (set from the warm-up's returns; see README) or scaled "
+        "categorical support: fixed ([v_min, v_max]), auto (set from the warm-up's returns) or scaled "
         "(rewards divided online by max(std(G), max|G| / reward_g_max), atoms fixed on [-reward_g_max, reward_g_max], "
         "101 of them unless num_atoms/v_min/v_max are given)",
     )
@@ -449,7 +449,7 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
         g_max = values.get("reward_g_max", 5.0)
         values.update({k: v for k, v in (("v_min", -g_max), ("v_max", g_max), ("num_atoms", 101)) if k not in user})
     if spec.critic == "categorical" and "v_min" not in PRESETS.get(values["env"], {}):
-        # no hand-set support for this task: the automatic one, widened for unseen rewards (README "support")
+        # no hand-set support for this task: the automatic one, widened for unseen rewards (docs/agents.md, "support")
         if not {"support", "v_min", "v_max"} & user.keys() and values.get("warmup_steps", 1) > 0:
             values["support"] = "auto"
             values["support_reach"] = user.get("support_reach", AUTO_REACH)

@@ -66,7 +66,7 @@ def users_of(key: str) -> list[str]:
 
 _DELAYED = dict(policy_delay=2, target_noise=0.2, noise_clip=0.5)
 _SINGLE = dict(n_critics=1, policy_delay=1, target_noise=0.0)
-# The recommended classification agent: see README "Agents" and docs/critic-ablation.md.
+# The recommended classification agent: see docs/agents.md and docs/critic-ablation.md.
 _TWIN_HL_GAUSS = dict(target="hl_gauss", n_critics=2, twin_reduce="min", critic_init="neutral", layer_norm=True)
 RECOMMENDED = dict(**_TWIN_HL_GAUSS, **_DELAYED)
 _SAC = dict(policy_delay=1, target_noise=0.0)

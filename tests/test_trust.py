@@ -286,6 +286,23 @@ def test_the_docs_example_of_a_users_own_loop_runs():
     assert torch_isfinite(q)
 
 
+def test_the_readme_first_run_runs_as_written(tmp_path, monkeypatch, capsys):
+    """README's one-minute first run, with a budget of 300 steps instead of 5,000 (the calls as written)."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    [block] = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if 'out="runs/first"' in b]
+    assert "steps=5_000" in block
+    monkeypatch.chdir(tmp_path)
+    short = block.replace("steps=5_000", "steps=300, warmup_steps=100, batch_size=16, q_episodes=1")
+    namespace: dict = {}
+    exec(compile(short, "README.md", "exec"), namespace)  # noqa: S102 (our own README)
+    assert namespace["returns"].shape == (10,) and namespace["action"].shape == (1,)
+    assert capsys.readouterr().out.startswith("Run(ce_plus on Pendulum-v1, seed 1, 300 steps, test return")
+    assert namespace["run"].summary["total_steps"] == 300 and (tmp_path / "runs" / "first" / "summary.json").is_file()
+
+
 def torch_isfinite(x) -> bool:
     import torch
 
