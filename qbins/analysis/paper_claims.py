@@ -12,7 +12,7 @@ PAPER_METHODS = ("ce", "kl", "sac", "ctd4")  # the methods the paper compares; q
 SOLVED = {"MountainCarContinuous-v0": 90.0, "LunarLanderContinuous-v3": 200.0, "BipedalWalker-v3": 300.0}
 TIME_METRICS = frozenset({"s_per_step", "train_time_per_episode_s"})
 LEARN_STEPS_FOR_TIME = 3_000  # the timing study's fixed learning steps (compilation and warm-up are off the clock)
-PAPER_EPISODES = 100  # the paper's budget: 100 training episodes per task (docs/agents.md, "How the paper's contradictions are resolved")
+PAPER_EPISODES = 100  # the paper's budget: 100 training episodes per task (docs/agents.md)
 
 
 @dataclass(frozen=True)
