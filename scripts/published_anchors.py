@@ -28,12 +28,35 @@ def _git(repo: Path, *args: str) -> bytes:
 
 def simbav2(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
     frames, prov = [], []
-    for name, algorithm, protocol in (
-        ("sac", "SAC", "SimbaV2 authors' SAC baseline; deterministic evaluation every 16,666 env steps"),
-        ("simbaV2_utd2", "SimbaV2 (UTD 2)", "SimbaV2, 2 updates per env step; evaluation every 50,000 env steps"),
+    for path, algorithm, protocol in (
+        (
+            "results/baseline/sac.csv",
+            "SAC",
+            "SimbaV2 authors' SAC baseline; deterministic evaluation every 16,666 env steps",
+        ),
+        (
+            "results/baseline/simbaV2_utd2.csv",
+            "SimbaV2 (UTD 2)",
+            "SimbaV2, 2 updates per env step; evaluation every 50,000 env steps",
+        ),
+        (
+            "results/scaling/utd/simbaV2_utd1.csv",
+            "SimbaV2 (UTD 1)",
+            "SimbaV2 at 1 update per env step (the paper's UTD scaling study); evaluation every 50,000 env steps",
+        ),
+        (
+            "results/baseline/crossq.csv",
+            "CrossQ",
+            "CrossQ (1 update per env step) as run by the SimbaV2 authors; evaluation every 2,000 env steps",
+        ),
+        (
+            "results/baseline/mrq.csv",
+            "MR.Q",
+            "MR.Q (1 update per env step) as run by the SimbaV2 authors; evaluation every 5,000 env steps",
+        ),
     ):
-        path = f"results/baseline/{name}.csv"
         d = pd.read_csv(io.BytesIO(_git(repo, "show", f"{commit}:{path}")))
+        d = d.assign(env_name=d.env_name.str.replace("_v4", "-v4", regex=False))  # the UTD study writes Hopper_v4
         d = d[(d.metric == "avg_return") & d.env_name.isin([f"{t}-v4" for t in TASKS]) & (d.env_step <= MAX_STEP)]
         frames.append(
             pd.DataFrame(

@@ -18,12 +18,19 @@ from qbins.study import expand
 
 def test_the_committed_reference_table_has_its_provenance():
     table, prov = published.load_published()
-    assert {p["algorithm"] for p in prov} == {"SAC", "SimbaV2 (UTD 2)", "TD3"}
+    assert {p["algorithm"] for p in prov} == {"SAC", "SimbaV2 (UTD 2)", "SimbaV2 (UTD 1)", "CrossQ", "MR.Q", "TD3"}
     for p in prov:
         assert p["repository"].startswith("https://github.com/") and len(p["commit"]) == 40 and p["seeds"] >= 5
     at = published.at_step(table[table.algorithm == "SAC"], 100_000)
     assert set(at.step) == {99_996}  # SimbaV2 evaluates SAC every 16,666 steps
     assert at.groupby("task").seed.nunique().to_dict() == {t: 10 for t in ("Ant", "HalfCheetah", "Hopper", "Walker2d")}
+    # the one-update-per-step agents, each at its own evaluation nearest 100k (the UTD study's ids normalised)
+    for algorithm, step, seeds in (("CrossQ", 100_000, 10), ("MR.Q", 100_000, 10), ("SimbaV2 (UTD 1)", 100_000, 5)):
+        at = published.at_step(table[table.algorithm == algorithm], 100_000)
+        assert set(at.step) == {step} and set(at.env) == {
+            f"{t}-v4" for t in ("Ant", "HalfCheetah", "Hopper", "Walker2d")
+        }
+        assert set(at.groupby("task").seed.nunique()) == {seeds}, algorithm
 
 
 def _write(tmp_path, prov):
