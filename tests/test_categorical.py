@@ -14,6 +14,11 @@ def proj(p, r, d=0.0, gamma=1.0, z=Z5, bound=None):
     return project(p, torch.tensor([r], dtype=z.dtype), torch.tensor([d]), gamma, z, lb)[0]
 
 
+def test_support_refuses_fewer_than_two_atoms():
+    with pytest.raises(ValueError, match="num_atoms=1 is invalid: need at least 2 atoms"):
+        support(0.0, 1.0, 1)
+
+
 def test_support_matches_algorithm_1():
     z = support(-1000.0, 0.0, 51)
     assert z.shape == (51,)

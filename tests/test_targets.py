@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.stats import norm, wasserstein_distance
 
-from qbins.functional.categorical import cross_entropy, hellinger, hl_gauss, two_hot, wasserstein
+from qbins.functional.categorical import cross_entropy, hellinger, hl_gauss, kl_divergence, two_hot, wasserstein
 
 Z5 = torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0], dtype=torch.float64)  # dz = 1
 
@@ -119,3 +119,24 @@ def test_losses_are_zero_at_the_target_and_positive_elsewhere():
         other = torch.softmax(torch.randn(4, 6, dtype=torch.float64), -1)
         assert (loss(torch.log(q), other) > 0).all()
     assert math.isfinite(cross_entropy(torch.log(q), q).sum().item())
+
+
+def test_two_hot_on_a_support_whose_bins_are_not_one_wide():
+    """dz = 0.5: the value's position in bins is (v - z_0) / dz (a support with dz = 1 cannot tell / from *)."""
+    z = torch.tensor([-1.0, -0.5, 0.0, 0.5, 1.0], dtype=torch.float64)
+    out = two_hot(torch.tensor([0.25, -0.875], dtype=torch.float64), z)
+    want = torch.tensor([[0, 0, 0.5, 0.5, 0], [0.75, 0.25, 0, 0, 0]], dtype=torch.float64)
+    assert torch.allclose(out, want)
+
+
+def test_every_loss_gives_one_value_per_sample_by_hand():
+    """A batch of two different samples: each loss is per sample, over the atoms only."""
+    logits = torch.tensor([[0.0, 0.0], [0.0, math.log(3.0)]], dtype=torch.float64)  # q = [1/2, 1/2], [1/4, 3/4]
+    target = torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
+    z = torch.tensor([0.0, 2.0], dtype=torch.float64)  # dz = 2
+    ce = torch.tensor([math.log(2.0), -math.log(0.75)], dtype=torch.float64)
+    assert torch.allclose(cross_entropy(logits, target), ce)
+    assert torch.allclose(kl_divergence(logits, target), ce)  # one-hot targets: no entropy
+    assert torch.allclose(hellinger(logits, target), torch.tensor([1 - math.sqrt(0.5), 1 - math.sqrt(0.75)]).double())
+    # W1 = dz * |CDF_q - CDF_target| at the first atom: 2 * |0.5 - 1|, 2 * |0.25 - 0|
+    assert torch.allclose(wasserstein(logits, target, z), torch.tensor([1.0, 0.5], dtype=torch.float64))
