@@ -164,6 +164,7 @@ def _study(args: argparse.Namespace) -> int:
         rerun_changed=getattr(args, "rerun_changed", False),
         population=getattr(args, "population", 1),
         study=args.study,
+        keep_resume=getattr(args, "keep_resume", False),
     )
     print(
         f"study: {len(specs)} runs in {out} ({time.perf_counter() - t0:.0f}s this invocation); index: {out}/results.csv"
@@ -350,6 +351,12 @@ def _add_study(sub) -> None:
         "--rerun-changed",
         action="store_true",
         help="redo finished runs whose config.json differs from the grid's (default: refuse)",
+    )
+    st.add_argument(
+        "--keep-resume",
+        action="store_true",
+        help="keep each finished run's resume.pt (its replay buffer), so that runs can be extended "
+        "(qbins train --resume RUN --steps N); default: deleted when the run finishes",
     )
     st.set_defaults(func=_study)
 

@@ -87,6 +87,17 @@ def test_extend_from_the_cli_with_a_suffixed_budget(tmp_path, capsys):
     assert "finished run of 500 steps" in err and len(err.splitlines()) == 1
 
 
+def test_a_study_deletes_finished_runs_resume_points_unless_asked_to_keep_them(tmp_path):
+    from qbins.study import expand, run_study
+
+    specs = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1,), sets={**BASE, "steps": 300})
+    run_study(specs, tmp_path / "dropped", workers=1, progress=False)
+    assert not list((tmp_path / "dropped").rglob("resume.pt"))  # a grid of buffers would fill a disk
+    run_study(specs, tmp_path / "kept", workers=1, progress=False, keep_resume=True)
+    [kept] = list((tmp_path / "kept").rglob("resume.pt"))
+    assert qbins.resume(kept.parent, steps=400).summary["total_steps"] == 400
+
+
 def _filled(capacity: int, n: int) -> ReplayBuffer:
     buf = ReplayBuffer(capacity, 2, 1, 0.99)
     for i in range(n):

@@ -278,6 +278,7 @@ def test_existing_run_dir_is_refused_unless_forced(tmp_path):
         "checkpoint.pt",
         "config.json",
         "metrics.csv",
+        "resume.pt",  # kept at the final step, so the run can be extended
         "summary.json",
         "tb",
     ]

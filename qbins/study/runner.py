@@ -31,6 +31,7 @@ from qbins.study.display import Display
 from qbins.study.executors import local, ray_executor, run_one, run_population  # noqa: F401 (run_one: public)
 from qbins.study.grid import RunSpec
 from qbins.study.settings import check_settings, is_done, study_lock  # noqa: F401 (is_done: public)
+from qbins.training.rundir import RESUME_FILE
 
 EXECUTORS = ("local", "ray")
 
@@ -41,8 +42,8 @@ def group_populations(specs: list[RunSpec], population: int, workers: int = 1) -
     The layout never leaves a worker idle that single-seed runs would use: while there are fewer
     populations than ``workers``, the populations are made smaller (8 seeds, ``--population 8``, 2
     workers: two populations of 4, one per core), down to one seed each. The populations of one
-    group have one size wherever a size of at least half the largest divides its seed count (8
-    seeds, ``--population 3``: four of 2, not 3 + 3 + 2), since a seed's numbers depend on its
+    group have one size wherever a size of at least half the largest, and at least 2, divides its
+    seed count (8 seeds, ``--population 3``: four of 2, not 3 + 3 + 2), since a seed's numbers depend on its
     population's size (matmul rounding); ``unequal_populations`` names the groups where they cannot."""
     if population < 1:
         raise QbinsError(f"--population {population} is invalid: must be a positive integer")
@@ -55,7 +56,7 @@ def group_populations(specs: list[RunSpec], population: int, workers: int = 1) -
         for g in groups.values():
             n = -(-len(g) // size)  # populations of this group
             even = -(-len(g) // n)  # as even as they can be: 8 seeds in 2 are 4 + 4, not 7 + 1
-            equal = next((s for s in range(even, (even - 1) // 2, -1) if len(g) % s == 0), even)
+            equal = next((s for s in range(even, max(1, (even - 1) // 2), -1) if len(g) % s == 0), even)
             out += [g[k : k + equal] for k in range(0, len(g), equal)]
         return out
 
@@ -154,12 +155,15 @@ def run_study(
     rerun_changed: bool = False,
     population: int = 1,
     study: str = "main",
+    keep_resume: bool = False,
 ) -> StudyResult:
     """Run every spec not yet finished; write ``out/study.json`` and ``out/results.csv``.
 
     ``population`` > 1 trains up to that many seeds of one (task, label) in one process
     (``qbins.training.train_population``; one worker or Ray task per population). Finished runs made
-    with other settings are refused (QbinsError) unless ``rerun_changed``."""
+    with other settings are refused (QbinsError) unless ``rerun_changed``. A finished run's
+    ``resume.pt`` (its replay buffer: a grid of long runs would fill a disk) is deleted unless
+    ``keep_resume`` (then each run can be extended, ``qbins.resume(run_dir, steps=N)``)."""
     if executor not in EXECUTORS:
         raise QbinsError(f"unknown executor {executor!r}: allowed {', '.join(EXECUTORS)}")
     workers = workers or (1 if study == "timing" else mp.cpu_count())
@@ -177,11 +181,19 @@ def run_study(
     with study_lock(out):
         for spec in changed:
             shutil.rmtree(spec.path(out))
-        return _run_locked(specs, out, executor, workers, address, progress, population, study)
+        return _run_locked(specs, out, executor, workers, address, progress, population, study, keep_resume)
 
 
 def _run_locked(
-    specs, out: Path, executor: str, workers: int, address, progress, population=1, study: str = "main"
+    specs,
+    out: Path,
+    executor: str,
+    workers: int,
+    address,
+    progress,
+    population=1,
+    study: str = "main",
+    keep_resume: bool = False,
 ) -> StudyResult:
     _write_study_json(out, specs, executor, study)
     previous = _previous_index(out, specs)
@@ -203,6 +215,8 @@ def _run_locked(
         for spec, result, running in stream if todo else ():
             if spec is not None:
                 rows[spec.name] = _row(spec, out, result)
+                if result.get("status") == "ok" and not keep_resume:
+                    (spec.path(out) / RESUME_FILE).unlink(missing_ok=True)
                 _write_index(out, rows, specs, previous)
             display.update(spec, result["status"] if result else None, running)
     finally:
