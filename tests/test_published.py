@@ -181,8 +181,9 @@ def test_a_task_no_agent_separates_from_random_play_is_left_out_of_the_aggregate
     assert separation_p(np.array([5.0]), np.array([1.0, 2.0])) == 1.0
 
 
-def _study_from_committed(tmp_path, runs: dict[str, list[int]]):
-    """A study directory holding the committed MuJoCo runs of ``{label: seeds}`` (every task)."""
+def _study_from_committed(tmp_path, runs: dict[str, list[int]], only: dict[str, str] | None = None):
+    """A study directory holding the committed MuJoCo runs of ``{label: seeds}`` (every task, or for a
+    label in ``only`` the one env it names)."""
     import shutil
 
     src = Path(__file__).resolve().parents[1] / "docs" / "studies" / "mujoco-100k"
@@ -191,7 +192,8 @@ def _study_from_committed(tmp_path, runs: dict[str, list[int]]):
     table = pd.read_csv(src / "results.csv")
     wanted = np.zeros(len(table), bool)
     for label, seeds in runs.items():
-        wanted |= (table.label == label).to_numpy() & table.seed.isin(seeds).to_numpy()
+        on = (table.env == only[label]).to_numpy() if label in (only or {}) else True
+        wanted |= (table.label == label).to_numpy() & table.seed.isin(seeds).to_numpy() & on
     keep = table[(table.status == "ok").to_numpy() & wanted]
     keep.to_csv(study / "results.csv", index=False)
     for p in keep.path:
@@ -231,6 +233,25 @@ def test_an_agent_with_too_few_seeds_is_left_out_of_the_aggregates_not_the_other
     assert "3 seeds per task." in aggregates and "| ce |" not in aggregates.split("### Cost")[0]
     assert "| ce_plus |" in aggregates and "| sac |" in aggregates
     assert "P(ce_plus > sac) = " in aggregates and "![performance profiles](p.png)" in aggregates
+
+
+def test_an_aggregate_never_rests_on_too_few_seeds_or_a_subset_of_the_tasks(tmp_path):
+    """Agents with one seed once made the aggregate: ``ce`` (one seed on every task) was left out, the
+    tasks shrank to those the rest covered and ``sac``'s single HalfCheetah run was aggregated alone,
+    with a CI of one point (the recipe screening's first runs). Cells with fewer than 3 seeds stay
+    out; an agent then missing a task is named with its fewest seeds (0 where it never ran)."""
+    from qbins.analysis.published import mujoco_report
+
+    study, _ = _study_from_committed(tmp_path, {"ce": [1], "sac": [1]}, only={"sac": "HalfCheetah-v4"})
+    text = mujoco_report(study)
+    assert "Not yet: no agent has 3 or more runs on every task of the study." in text
+    assert "| sac |" not in text.split("### Cost")[0]
+    (tmp_path / "b").mkdir()
+    study, _ = _study_from_committed(tmp_path / "b", {"ce_plus": [1, 2, 3], "sac": [1]}, only={"sac": "HalfCheetah-v4"})
+    aggregates = mujoco_report(study).split("### Aggregates")[1].split("### Cost")[0]
+    assert "Tasks: HalfCheetah, Hopper, Walker2d; 3 seeds per task." in aggregates
+    assert "Left out until they have 3 seeds on every task: sac (fewest 0)." in aggregates
+    assert "| ce_plus |" in aggregates and "| sac |" not in aggregates
 
 
 def test_the_performance_profile_legend_names_each_agents_line():
@@ -309,3 +330,40 @@ def test_compare_works_from_a_wheel(tmp_path):
         env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
     ).stdout.split()
     assert out[0].startswith(str(tmp_path / "site")) and int(out[1]) > 1000
+
+
+def test_the_screening_selection_rule_by_hand():
+    """docs/mujoco.md's rule: the highest IQM wins, a variant less than 0.01 below it ties, and the
+    tied variant with fewer ingredients wins (the earlier one where counts are equal)."""
+    from qbins.analysis.published import recipe_candidates, select_variant
+
+    ladder = {"a": 0, "b": 1, "c": 2}
+    assert select_variant({"a": 0.5, "b": 0.6, "c": 0.595}, ladder) == "b"  # c ties with b, b is cheaper
+    assert select_variant({"a": 0.595, "b": 0.6, "c": 0.3}, ladder) == "a"  # a ties with the best
+    assert select_variant({"a": 0.589, "b": 0.6, "c": 0.3}, ladder) == "b"  # 0.011 below: no tie
+    assert select_variant({"a": 0.2, "b": 0.3, "c": 0.9}, ladder) == "c"
+    assert select_variant({"x": 0.6, "y": 0.6}, {"x": 1, "y": 1}) == "x"
+    assert select_variant({"x": 0.6, "y": 0.6}, {"y": 1, "x": 1}) == "y"
+    assert recipe_candidates() == {
+        "sac_ce": 0,
+        "sac_ce_scaled": 1,
+        "sac_ce_scaled_a": 1,
+        "sac_ce_scaled_obs": 2,
+        "sac_ce_scaled_obs_gamma": 3,
+    }
+
+
+def test_the_selection_waits_for_every_candidate_on_every_task():
+    from qbins.analysis.published import selection_lines
+
+    agg = pd.DataFrame(
+        dict(algorithm=["sac_ce", "sac_ce_scaled_a", "sac_matched"], iqm=[0.40, 0.395, 0.9], iqm_lo=0.1, iqm_hi=1.0)
+    )
+    lines = selection_lines(agg, ["sac_ce", "sac_ce_scaled_a", "sac_matched"])
+    assert lines[-1].startswith("Chosen: sac_ce (")  # the control is not a candidate; 0.005 below ties
+    assert "| sac_ce_scaled_a | 1 | 0.395 | [0.100, 1.000] |" in lines
+    assert selection_lines(agg, ["sac_ce", "sac_ce_scaled", "sac_ce_scaled_a"])[-1] == (
+        "Not yet: waiting for 3 seeds on every task of sac_ce_scaled."
+    )
+    assert selection_lines(agg, ["sac_ce", "sac_ce_scaled_a"], missing=["Walker2d"])[-1].startswith("Not yet:")
+    assert selection_lines(agg, ["ce_plus", "sac"]) == []

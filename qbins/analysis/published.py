@@ -135,15 +135,20 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
     published SAC at 1M = 1, P(ce_plus > sac / td3), and the performance profile figure."""
     random = meta["random"]["scores"]
     scores = normalise(ours, random, reference)
-    # an agent with fewer seeds on some task stays out: its bootstrap would be degenerate (one run)
-    # and it must not hide the others' aggregates; it is named
-    fewest = scores.groupby(["label", "task"]).seed.nunique().groupby("label").min()
-    on_every = scores.groupby("label").task.nunique() == scores.task.nunique()
-    few = [lab for lab in fewest.index if on_every[lab] and fewest[lab] < AGGREGATE_MIN_SEEDS]
-    mats, tasks, _ = score_matrices(scores[~scores.label.isin(few)])
+    # a (agent, task) cell with fewer seeds stays out: its bootstrap would be degenerate (one run) and
+    # it must not cut the others' matrices; the aggregate's tasks are those the kept cells cover, and
+    # an agent then missing one of them is left out and named
+    per = scores.groupby(["label", "task"]).seed.nunique()
+    enough = per[per >= AGGREGATE_MIN_SEEDS].index
+    mats, tasks, _ = score_matrices(scores[pd.MultiIndex.from_frame(scores[["label", "task"]]).isin(enough)])
     if not mats:
-        return [f"Not yet: no agent has {AGGREGATE_MIN_SEEDS} or more runs on every task of the study."]
+        empty = pd.DataFrame(columns=["algorithm"])
+        return [f"Not yet: no agent has {AGGREGATE_MIN_SEEDS} or more runs on every task of the study."] + (
+            selection_lines(empty, scores.label.unique())
+        )
     agg = aggregates(mats)
+    fewest = per.unstack(fill_value=0).reindex(columns=tasks, fill_value=0).min(axis=1)
+    few = [lab for lab in dict.fromkeys(scores.label) if lab not in mats]
     left_out = (
         f" Left out until they have {AGGREGATE_MIN_SEEDS} seeds on every task: "
         + ", ".join(f"{lab} (fewest {fewest[lab]})" for lab in few)
@@ -151,6 +156,9 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
         if few
         else ""
     )
+    missing = sorted(set(scores.task) - set(tasks))
+    if missing:
+        left_out += f" Left out until an agent has {AGGREGATE_MIN_SEEDS} seeds there: {', '.join(missing)}."
     lines = [
         "Normalised per task: (return - random) / (published SAC at 1M - random); random = "
         + ", ".join(f"{t} {v:,.1f}" for t, v in random.items() if t in tasks)
@@ -160,6 +168,7 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
         "",
         *aggregate_table(agg),
     ]
+    lines += selection_lines(agg, scores.label.unique(), missing)
     for other in ("sac", "td3"):
         if "ce_plus" in mats and other in mats:
             p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
@@ -168,6 +177,57 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
         path = performance_profile(mats, figure, title=f"MuJoCo at {int(ours['at'].max()):,} steps")
         lines += ["", f"![performance profiles]({figure_link(path, markdown)})"]
     return lines
+
+
+SELECTION_TIE = 0.01  # IQMs closer than this are a tie, won by the variant with fewer ingredients
+
+
+def recipe_candidates() -> dict[str, int]:
+    """The recipe screening's candidates (the ``sac_ce`` variants of ``qbins.study.grid``), in the
+    ladder's order, each with its number of ingredients (its settings, the initial temperature not
+    counted: it is a setting of the scaling, docs/mujoco.md's amendment)."""
+    from qbins.study.grid import RECIPE_VARIANTS
+
+    return {lab: len(set(sets) - {"init_alpha"}) for lab, (agent, sets) in RECIPE_VARIANTS.items() if agent == "sac_ce"}
+
+
+def select_variant(iqm: dict[str, float], ingredients: dict[str, int], tie: float = SELECTION_TIE) -> str:
+    """The selection rule fixed before the screening (docs/mujoco.md): the highest IQM of normalised
+    scores wins; every variant less than ``tie`` below it ties with it, and among the tied the one
+    with the fewest ingredients wins (the earlier in ``ingredients``' order where counts are equal)."""
+    best = max(iqm[lab] for lab in ingredients)
+    tied = [lab for lab in ingredients if best - iqm[lab] < tie]
+    return min(tied, key=lambda lab: ingredients[lab])  # min keeps the first of equal counts
+
+
+def selection_lines(
+    agg: pd.DataFrame, labels, missing: list[str] = (), candidates: dict[str, int] | None = None
+) -> list[str]:
+    """Markdown: the screening's selection rule applied to ``aggregates``' table, once every candidate
+    that ran (``labels``: the study's) is in it and no task of the study is ``missing`` from it;
+    nothing for a study without candidates."""
+    candidates = recipe_candidates() if candidates is None else candidates
+    ran = {lab: n for lab, n in candidates.items() if lab in set(labels)}
+    if not ran:
+        return []
+    lines = ["", "### Selection (the recipe screening's rule)", ""]
+    rows = agg.set_index("algorithm")
+    waiting = [lab for lab in ran if lab not in rows.index or missing]
+    if waiting:
+        return [*lines, f"Not yet: waiting for {AGGREGATE_MIN_SEEDS} seeds on every task of {', '.join(waiting)}."]
+    chosen = select_variant({lab: float(rows.loc[lab, "iqm"]) for lab in ran}, ran)
+    return [
+        *lines,
+        "| variant | ingredients | IQM | 95% CI |",
+        "|---|---|---|---|",
+        *(
+            f"| {lab} | {n} | {rows.loc[lab, 'iqm']:.3f} | [{rows.loc[lab, 'iqm_lo']:.3f}, "
+            f"{rows.loc[lab, 'iqm_hi']:.3f}] |"
+            for lab, n in ran.items()
+        ),  # fmt: skip
+        "",
+        f"Chosen: {chosen} (the highest IQM; IQMs within {SELECTION_TIE} of it tie, won by fewer ingredients).",
+    ]
 
 
 def aggregate_table(agg: pd.DataFrame) -> list[str]:
