@@ -147,6 +147,7 @@ def _study(args: argparse.Namespace) -> int:
         seeds=parse_seeds(args.seeds) if args.seeds else None,
         steps=args.steps,
         sets=parse_sets(args.set),
+        labels=args.labels,
     )
     out = args.out or f"runs/study-{args.preset or 'custom'}" + ("" if args.study == "main" else f"-{args.study}")
     if args.dry_run:
@@ -332,6 +333,12 @@ def _add_study(sub) -> None:
     )
     st.add_argument("--envs", nargs="+", default=None, help="task ids (replace the preset's)")
     st.add_argument("--agents", nargs="+", default=None, help=f"agents (replace the preset's): {', '.join(AGENTS)}")
+    st.add_argument(
+        "--labels",
+        nargs="+",
+        default=None,
+        help="only these of the study's run labels (e.g. --study recipe --labels sac_ce sac_matched); default all",
+    )
     st.add_argument("--seeds", default=None, help="e.g. 1-30 or 1,2,5-7")
     st.add_argument("--steps", type=steps_arg, default=None, help="steps per run (default: preset / task budget)")
     st.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field in every run")

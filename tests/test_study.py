@@ -101,11 +101,31 @@ def test_named_studies():
         (dict(envs=["Nope-v0"]), "unknown env id 'Nope-v0'"),
         (dict(preset="smoke", steps=0), "--steps 0"),
         (dict(preset="smoke", sets={"v_min": 5.0, "v_max": 1.0}), "v_min"),
+        (dict(study="recipe", envs=["Hopper-v4"], labels=["sac_cee"]), "--labels sac_cee: not a label of study "),
+        (dict(preset="smoke", labels=["ce", "kl_plus"]), r"--labels kl_plus: .*allowed ce, kl, sac, td3, ctd4$"),
     ],
 )
 def test_expand_errors(kw, needle):
     with pytest.raises(QbinsError, match=needle):
         expand(**kw)
+
+
+def test_labels_pick_runs_of_a_study_and_keep_their_settings():
+    """``--labels`` keeps a study's runs of those labels, each with the settings the whole study gives it
+    (so that a verdict can run two of the recipe's variants into the screening's directory)."""
+    whole = expand(study="recipe", preset="mujoco", envs=["Hopper-v4", "Walker2d-v4"], seeds=(1, 2))
+    two = expand(
+        study="recipe", preset="mujoco", envs=["Hopper-v4", "Walker2d-v4"], seeds=(1, 2),
+        labels=["sac_matched", "sac_ce_scaled_obs_gamma"],
+    )  # fmt: skip
+    assert [s.name for s in two] == [
+        f"{env}/{label}/seed_{seed}"
+        for env in ("Hopper-v4", "Walker2d-v4")
+        for label in ("sac_ce_scaled_obs_gamma", "sac_matched")
+        for seed in (1, 2)
+    ]
+    assert set(two) <= set(whole) and len(whole) == 2 * 2 * 7
+    assert expand(preset="smoke", labels=["td3"]) == [s for s in expand(preset="smoke") if s.label == "td3"]
 
 
 def grid():

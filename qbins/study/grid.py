@@ -227,8 +227,10 @@ def expand(
     seeds=None,
     steps: int | None = None,
     sets: dict[str, Any] | None = None,
+    labels=None,
 ) -> list[RunSpec]:
-    """All runs of ``study`` at ``preset`` scale; explicit arguments replace the preset's."""
+    """All runs of ``study`` at ``preset`` scale; explicit arguments replace the preset's. ``labels``:
+    only the runs of these labels (e.g. two variants of ``recipe``), each of which the study must have."""
     if study not in STUDIES:
         raise QbinsError(f"unknown study {study!r}: allowed {', '.join(STUDIES)}")
     if preset is not None and preset not in PRESETS:
@@ -253,7 +255,16 @@ def expand(
     specs = []
     for env in dict.fromkeys(canonical_env_id(e) for e in envs):
         check_env_id(env)
-        for label, agent, extra in STUDIES[study](agents, env):
+        variants = STUDIES[study](agents, env)
+        unknown = [lab for lab in labels or () if lab not in {v[0] for v in variants}]
+        if unknown:
+            raise QbinsError(
+                f"--labels {' '.join(unknown)}: not a label of study {study!r} on {env}; "
+                f"allowed {', '.join(v[0] for v in variants)}"
+            )
+        for label, agent, extra in variants:
+            if labels and label not in labels:
+                continue
             ov = tuple(sorted({**overrides, **extra}.items()))
             for seed in seeds:
                 specs.append(RunSpec(env, label, agent, seed, ov))
