@@ -140,3 +140,30 @@ def test_every_loss_gives_one_value_per_sample_by_hand():
     assert torch.allclose(hellinger(logits, target), torch.tensor([1 - math.sqrt(0.5), 1 - math.sqrt(0.75)]).double())
     # W1 = dz * |CDF_q - CDF_target| at the first atom: 2 * |0.5 - 1|, 2 * |0.25 - 0|
     assert torch.allclose(wasserstein(logits, target, z), torch.tensor([1.0, 0.5], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("name", ["cross_entropy", "kl_divergence", "hellinger", "wasserstein", "expectation"])
+def test_an_ensembles_logits_give_each_member_its_own_values(name):
+    """The critics pass (E, B, K) logits, E members against one (B, K) target (critics.py: ``_loss``,
+    ``q_value``): each member's (B,) row must be that member's own 2-D result, the softmax and the sum
+    over the atoms only. mutmut's ``dim=-1`` -> ``dim=+1`` survived every 2-D test (axis 1 is the last
+    axis there) while in 3-D it is the batch axis."""
+    from qbins.functional import categorical as cat
+
+    torch.manual_seed(0)
+    z = cat.support(-2.0, 2.0, 5).double()
+    logits = torch.randn(2, 3, 5, dtype=torch.float64)  # (E, B, K), E, B, K all different
+    target = torch.softmax(torch.randn(3, 5, dtype=torch.float64), -1)  # (B, K)
+    if name == "expectation":
+        both = cat.expectation(logits, z)
+        by_hand = [[sum(math.exp(v) * zk for v, zk in zip(row, z.tolist())) / sum(math.exp(v) for v in row)
+                    for row in member.tolist()] for member in logits]  # fmt: skip
+        assert both.shape == (2, 3) and torch.allclose(both, torch.tensor(by_hand, dtype=torch.float64))
+        return
+    fn = getattr(cat, name)
+    extra = (z,) if name == "wasserstein" else ()
+    both = fn(logits, target, *extra)  # (E, B)
+    assert both.shape == (2, 3)
+    for e in range(2):
+        assert torch.allclose(both[e], fn(logits[e], target, *extra))
+    assert not torch.allclose(both[0], both[1])  # the members' logits differ, so do their losses
