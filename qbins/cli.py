@@ -147,7 +147,7 @@ def _study(args: argparse.Namespace) -> int:
         seeds=parse_seeds(args.seeds) if args.seeds else None,
         steps=args.steps,
         sets=parse_sets(args.set),
-        labels=args.labels,
+        labels=getattr(args, "labels", None),
     )
     out = args.out or f"runs/study-{args.preset or 'custom'}" + ("" if args.study == "main" else f"-{args.study}")
     if args.dry_run:

@@ -162,3 +162,32 @@ def test_a_resumed_run_says_from_which_step(tmp_path, capsys, monkeypatch):
     capsys.readouterr()
     assert main(["train", "--resume", str(out)]) == 0
     assert f"qbins: resuming {str(out)!r} from step 200" in capsys.readouterr().err
+
+
+def test_reproduce_runs_the_preset_study_then_its_report(tmp_path, monkeypatch):
+    """The quick start's main job, `qbins reproduce --preset quick`, wired end to end with the training
+    and the report stood in for: it expands the preset's grid, runs it into --out and reports that
+    directory (a new `qbins study` option once broke it: its namespace lacked the attribute)."""
+    from types import SimpleNamespace
+
+    import qbins.cli
+    import qbins.study
+    from qbins.study import expand
+
+    calls = {}
+
+    def run_study(specs, out, **kw):
+        calls["study"] = (specs, out)
+        return SimpleNamespace(failed=[])
+
+    def report(args):
+        calls["report"] = args
+        return 0
+
+    monkeypatch.setattr(qbins.study, "run_study", run_study)
+    monkeypatch.setattr(qbins.cli, "_report", report)
+    out = str(tmp_path / "q")
+    assert main(["reproduce", "--preset", "quick", "--out", out]) == 0
+    specs, where = calls["study"]
+    assert specs == expand(preset="quick") and where == out
+    assert calls["report"].study_dir == out and calls["report"].out == str(tmp_path / "q" / "report")
