@@ -271,3 +271,22 @@ def test_study_progress_line_gives_its_eta_as_runs_do(monkeypatch, capsys):
     d = display.Display(total=4, already=0, enabled=True)
     d.update(RunSpec("Pendulum-v1", "ce", "ce", 1), "ok", [])
     assert "study 1/4 done, 0 failed, ETA 12m34s; Pendulum-v1" in capsys.readouterr().err
+
+
+def test_a_later_invocation_keeps_the_earlier_rows_of_the_index_exactly(tmp_path):
+    """Each invocation rewrites results.csv with the earlier invocations' rows read back from it; the
+    default CSV float parser is one ulp off for some values (-40.620478215847236 came back as
+    -40.62047821584724), so every invocation moved committed numbers. They now survive exactly."""
+    from qbins.study.runner import _previous_index, _write_index
+
+    value = -40.620478215847236
+    run = tmp_path / "Pendulum-v1" / "ce" / "seed_1"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(json.dumps({"eval_return_mean": value}))
+    row = dict(run="Pendulum-v1/ce/seed_1", env="Pendulum-v1", label="ce", agent="ce", seed=1,
+               path="Pendulum-v1/ce/seed_1", status="ok", eval_return_mean=value)  # fmt: skip
+    _write_index(tmp_path, {}, [], previous=[row])
+    for _ in range(2):  # two later invocations of other runs
+        _write_index(tmp_path, {}, [], previous=_previous_index(tmp_path, []))
+    [again] = _previous_index(tmp_path, [])
+    assert again["eval_return_mean"] == value

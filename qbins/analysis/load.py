@@ -28,7 +28,7 @@ def load_study(path: str | Path) -> Study:
     index = path / "results.csv"
     if not index.is_file():
         raise QbinsError(f"{str(path)!r} is not a study directory: no results.csv (run `qbins study` first)")
-    table = pd.read_csv(index)
+    table = pd.read_csv(index, float_precision="round_trip")  # the summaries' floats exactly
     ok, failed = table[table.status == "ok"].copy(), table[table.status != "ok"].copy()
     if ok.empty:
         raise QbinsError(f"study {str(path)!r} has no finished runs")

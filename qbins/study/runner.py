@@ -108,7 +108,8 @@ def _previous_index(out: Path, specs: list[RunSpec]) -> list[dict[str, Any]]:
     """Rows of ``out/results.csv`` for runs outside this invocation's grid whose directory still
     holds a result: several invocations (e.g. one per task) can share one study directory."""
     try:
-        table = pd.read_csv(out / "results.csv")
+        # round_trip: the default parser can be one ulp off, so each invocation would move earlier rows
+        table = pd.read_csv(out / "results.csv", float_precision="round_trip")
     except (OSError, ValueError):
         return []
     names = {s.name for s in specs}
