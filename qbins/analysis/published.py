@@ -224,7 +224,7 @@ def selection_lines(
             f"| {lab} | {n} | {rows.loc[lab, 'iqm']:.3f} | [{rows.loc[lab, 'iqm_lo']:.3f}, "
             f"{rows.loc[lab, 'iqm_hi']:.3f}] |"
             for lab, n in ran.items()
-        ),  # fmt: skip
+        ),
         "",
         f"Chosen: {chosen} (the highest IQM; IQMs within {SELECTION_TIE} of it tie, won by fewer ingredients).",
     ]

@@ -256,11 +256,11 @@ def expand(
     for env in dict.fromkeys(canonical_env_id(e) for e in envs):
         check_env_id(env)
         variants = STUDIES[study](agents, env)
-        unknown = [lab for lab in labels or () if lab not in {v[0] for v in variants}]
+        names = [v[0] for v in variants]
+        unknown = [lab for lab in labels or () if lab not in names]
         if unknown:
             raise QbinsError(
-                f"--labels {' '.join(unknown)}: not a label of study {study!r} on {env}; "
-                f"allowed {', '.join(v[0] for v in variants)}"
+                f"--labels {' '.join(unknown)}: not a label of study {study!r} on {env}; allowed {', '.join(names)}"
             )
         for label, agent, extra in variants:
             if labels and label not in labels:
