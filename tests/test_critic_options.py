@@ -106,6 +106,38 @@ def test_auto_support_rule_by_hand():
     assert (lo, hi) == pytest.approx((-12.0, 6.0))
 
 
+@pytest.mark.parametrize(
+    "rewards, ends, gamma, reach, want",
+    [
+        # episodes [1, 2] and [3, 4]: G = [1 + 2/2, 2, 3 + 4/2, 4] = [2, 2, 5, 4]; lo = 0 (all G > 0), span 5
+        ([1.0, 2.0, 3.0, 4.0], [1], 0.5, 0.0, (-5.0, 10.0)),
+        # an episode ending at index 0: G = [4, 2 + 2/2, 2] (not 4 + 3/2); hi 4
+        ([4.0, 2.0, 2.0], [0], 0.5, 0.0, (-4.0, 8.0)),
+        # an end at the last index changes nothing (the unfinished episode ends there anyway)
+        ([4.0, 2.0, 2.0], [0, 2], 0.5, 0.0, (-4.0, 8.0)),
+        # reach 1: w = max(5, 1 * max|r| 4 * 1 / (1 - 0.5)) = 8
+        ([1.0, 2.0, 3.0, 4.0], [1], 0.5, 1.0, (-8.0, 13.0)),
+        # reach 0.5: w = max(5, 0.5 * 4 * 2) = 5 -> the range term
+        ([1.0, 2.0, 3.0, 4.0], [1], 0.5, 0.5, (-5.0, 10.0)),
+        # reach 0.75: w = 0.75 * 4 * 2 = 6
+        ([1.0, 2.0, 3.0, 4.0], [1], 0.5, 0.75, (-6.0, 11.0)),
+        # gamma 1: the horizon is the warm-up's length (4): G = [10, 9, 7, 4], w = max(10, 1 * 4 * 4) = 16
+        ([1.0, 2.0, 3.0, 4.0], [], 1.0, 1.0, (-16.0, 26.0)),
+        # one transition
+        ([3.0], [], 0.5, 0.0, (-3.0, 6.0)),
+        # all rewards zero: the span's floor 1e-3
+        ([0.0, 0.0], [], 0.9, 0.0, (-1e-3, 1e-3)),
+    ],
+)
+def test_auto_support_pieces_by_hand(rewards, ends, gamma, reach, want):
+    assert auto_support(rewards, ends, gamma, reach) == pytest.approx(want, abs=1e-9)
+
+
+def test_auto_support_needs_a_transition():
+    with pytest.raises(ValueError, match="the automatic support needs at least one warm-up transition"):
+        auto_support([], [], 0.99)
+
+
 def test_auto_support_moves_online_and_target_atoms_and_keeps_task_units():
     run = qbins.train("ce", "Pendulum-v1", support="auto", **SMOKE)
     a = run.agent

@@ -68,6 +68,7 @@ def _td3(**sets):
         (0.3, 5.0, 0.8),  # the noise 0.2 * 5 = 1.0 is clipped at 0.5
         (0.3, -5.0, -0.2),  # ... on both sides
         (0.9, 2.0, 1.0),  # 0.9 + 0.4 = 1.3: the action is clamped to [-1, 1]
+        (-0.9, -2.0, -1.0),  # ... on both sides
     ],
 )
 def test_td3_target_smoothing_by_hand(pi, noise, want):
@@ -174,3 +175,121 @@ def test_policy_delay_and_polyak_in_the_update(compile_):
     torch.testing.assert_close(flat(agent.critic_target), ct0 + cfg.tau * (c2 - ct0))
     torch.testing.assert_close(flat(agent.actor_target), at0 + cfg.tau * (a2 - at0))
     assert not torch.equal(c1, c2)
+
+
+def test_smoothing_noise_is_drawn_only_when_smoothing_is_on():
+    b = _batch([0.0] * 256)
+    on = _td3()._noise(b)  # target_noise 0.2: standard normal draws, scaled in _target
+    assert on.shape == b.act.shape and 0.8 < on.std().item() < 1.2
+    assert torch.equal(_td3(target_noise=0.0)._noise(b), torch.zeros_like(b.act))
+
+
+def test_critic_loss_uses_the_noise_it_is_given_and_draws_its_own_otherwise():
+    agent = _td3()
+    b = random_batch(8)
+    noise = torch.full((8, 1), 1.5)
+    with torch.no_grad():
+        want = agent.critic.loss(b.obs, b.act, agent._target(b, noise))[0]
+    torch.testing.assert_close(agent.critic_loss(b, noise)[0], want)
+    torch.manual_seed(7)
+    drawn = agent._noise(b)
+    torch.manual_seed(7)
+    with torch.no_grad():
+        want = agent.critic.loss(b.obs, b.act, agent._target(b, drawn))[0]
+    torch.testing.assert_close(agent.critic_loss(b)[0], want)
+
+
+def test_sac_critic_loss_uses_the_noise_it_is_given():
+    agent = build_agent(resolve("sac", "Pendulum-v1", {"hidden": (4,)}), 3, 1)
+    b, eps, alpha = random_batch(8), torch.full((8, 1), 0.7), torch.tensor(0.3)
+    with torch.no_grad():
+        want = agent.critic.loss(b.obs, b.act, agent._target(b, alpha, eps))[0]
+    torch.testing.assert_close(agent.critic_loss(b, alpha, eps)[0], want)
+
+
+@pytest.mark.parametrize("name", ["td3", "sac"])
+def test_an_update_uses_the_randomness_update_inputs_drew(name):
+    """The update's critic loss is the one of the noise ``update_inputs`` drew (not of fresh draws)."""
+    import copy
+
+    cfg = resolve(name, "Pendulum-v1", {"hidden": (8,), "batch_size": 8})
+    agent = build_agent(cfg, 3, 1)
+    ref = copy.deepcopy(agent)
+    b = random_batch(8)
+    torch.manual_seed(3)
+    got = agent.update(b)["critic_loss"]
+    torch.manual_seed(3)
+    inputs, _ = ref.update_inputs(b)
+    n_draws = 2 if name == "sac" else 1
+    batch, draws = type(b)(*inputs[:-n_draws]), inputs[-n_draws:]
+    if name == "sac":  # the temperature's step comes first; the critic sees alpha after it
+        _, log_prob = ref.actor.sample(batch.obs, draws[0])
+        ref.alpha_opt.zero_grad()
+        ref.alpha_loss(log_prob).backward()
+        ref.alpha_opt.step()
+        want = ref.critic_loss(batch, ref.log_alpha.detach().exp(), draws[1])[0]
+    else:
+        want = ref.critic_loss(batch, draws[0])[0]
+    torch.testing.assert_close(got, want.detach())
+
+
+def test_updates_are_counted_and_the_policy_delay_follows_the_count():
+    agent = _td3(policy_delay=3)
+    flags = [agent.update_inputs(random_batch(4))[1] for _ in range(6)]
+    assert agent.n_updates == 6 and flags == [False, False, True, False, False, True]
+    sac = build_agent(resolve("sac", "Pendulum-v1", {"hidden": (4,)}), 3, 1)
+    assert sac.update_inputs(random_batch(4))[1] is True  # SAC's actor learns at every update (populations read it)
+
+
+@pytest.mark.parametrize("name", ["td3", "sac"])
+def test_the_actor_loss_gives_the_critic_no_gradient(name):
+    agent = build_agent(resolve(name, "Pendulum-v1", {"hidden": (4,)}), 3, 1)
+    obs = torch.randn(4, 3)
+    if name == "sac":
+        act, logp = agent.actor.sample(obs, torch.randn(4, 1))
+        loss = agent.actor_loss(obs, act, logp, torch.tensor(0.2))
+    else:
+        loss = agent.actor_loss(obs)
+    loss.backward()
+    assert all(p.grad is None for p in agent.critic.parameters())
+    assert all(p.grad is not None for p in agent.actor.parameters())
+    assert all(p.requires_grad for p in agent.critic.parameters())  # unfrozen again for its own step
+
+
+def test_observe_reward_restarts_the_scalers_return_at_an_episode_end():
+    agent = build_agent(resolve("sac", "Pendulum-v1", {"hidden": (4,), "reward_scale": "auto"}), 3, 1)
+    agent.observe_reward(1.0, True)  # G = 1, then restarted
+    agent.observe_reward(2.0, False)  # G = 2 (not 2 + gamma)
+    assert agent.reward_scaler.g == 2.0 and agent.reward_scaler.g_abs_max == 2.0
+
+
+@pytest.mark.parametrize("name", ["td3", "sac"])
+def test_extra_state_round_trip_continues_the_same_updates(name):
+    """Weights + ``extra_state`` (update count, optimisers' moments, running statistics) into a fresh
+    agent: the next updates are the same numbers as the original's."""
+    import copy
+
+    sets = {"hidden": (8,), "batch_size": 8, "obs_norm": True, "reward_scale": "auto"}
+    cfg = resolve(name, "Pendulum-v1", sets)
+    agent, fresh = build_agent(cfg, 3, 1), build_agent(cfg, 3, 1)
+    for i in range(3):
+        agent.observe(torch.randn(3).numpy())
+        agent.observe_reward(float(i), i == 1)
+        agent.update(random_batch(8, seed=i))
+    fresh.load_state_dict(agent.state_dict())
+    fresh.load_extra_state(copy.deepcopy(agent.extra_state()))  # a copy, as checkpoints hold
+    assert fresh.n_updates == agent.n_updates == 3
+    assert fresh.reward_scaler.state_dict() == agent.reward_scaler.state_dict()
+    for a in (agent, fresh):
+        torch.manual_seed(5)
+        for i in range(2):
+            a.update(random_batch(8, seed=10 + i))
+    for (k, p), q in zip(agent.state_dict().items(), fresh.state_dict().values()):
+        assert torch.equal(p, q), k
+
+
+def test_a_checkpoint_without_an_update_count_starts_counting_at_zero():
+    agent = _td3()
+    agent.n_updates = 5
+    agent.load_extra_state({})
+    assert agent.n_updates == 0

@@ -1,0 +1,97 @@
+"""The scalar and Gaussian critics on hand-computed cases: their losses and the metrics the loop
+records, the Gaussian heads' sigma floor, the fused Q-value the actor maximises, and the defaults
+and LayerNorm switch each critic and actor is built with (from the agents' configs too)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from qbins.actors import DeterministicActor, SquashedGaussianActor
+from qbins.agents import build_agent
+from qbins.config import resolve
+from qbins.critics import GaussianCritic, ScalarCritic
+
+
+def _constant_members(net, outputs) -> None:
+    """Member j of an EnsembleMLP outputs ``outputs[j]`` whatever its input (all weights zero)."""
+    with torch.no_grad():
+        for layer in net.layers:
+            layer.weight.zero_()
+            layer.bias.zero_()
+        for j, value in enumerate(outputs):
+            net.layers[-1].bias[j, 0, 0] = value
+
+
+def _inv_softplus(s: float) -> float:
+    return math.log(math.expm1(s))
+
+
+OBS, ACT = torch.zeros(2, 3), torch.zeros(2, 1)
+
+
+def test_scalar_critic_loss_and_metrics_by_hand():
+    critic = ScalarCritic(3, 1, (4,))
+    _constant_members(critic.net, [0.8, 0.3])  # Q_1 = 0.8, Q_2 = 0.3
+    loss, metrics = critic.loss(OBS, ACT, torch.tensor([1.0, 0.0]))
+    # member 1: mean(0.2^2, 0.8^2) = 0.34; member 2: mean(0.7^2, 0.3^2) = 0.29; 0.5 * (0.34 + 0.29)
+    assert loss.item() == pytest.approx(0.315, abs=1e-6)
+    assert set(metrics) == {"q_mean", "target_q_mean"}
+    assert metrics["q_mean"].item() == pytest.approx(0.55) and metrics["target_q_mean"].item() == pytest.approx(0.5)
+
+
+def _gaussian(fusion: str) -> GaussianCritic:
+    critic = GaussianCritic(3, 1, (4,), fusion=fusion)
+    # mu heads 1, 2, 0.5; sigma heads softplus(.) + 1e-6 = 1, 2, 0.5 (+1e-6)
+    _constant_members(critic.net, [1.0, 2.0, 0.5, *(_inv_softplus(s) for s in (1.0, 2.0, 0.5))])
+    return critic
+
+
+# sequential fusion of (1, 1), (2, 2), (0.5, 0.5): K_1 = 1 / 5, mu = 1.2; then with var 0.8 (kalman) or
+# 0.8 + 0.2 * 4 + 1e-6 (interpolated): K_2 = 0.8 / 1.05 or 1.6 / 1.85
+FUSED = {"kalman": (0.666667, 0.436437), "interpolated": (0.594595, 0.657598)}
+
+
+@pytest.mark.parametrize("fusion", ["kalman", "interpolated"])
+def test_gaussian_critic_q_value_is_the_fused_mean(fusion):
+    critic = _gaussian(fusion)
+    torch.testing.assert_close(critic.q_value(OBS, ACT), torch.full((2,), FUSED[fusion][0]), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("fusion", ["kalman", "interpolated"])
+def test_gaussian_critic_loss_and_metrics_by_hand(fusion):
+    critic = _gaussian(fusion)
+    target = (torch.tensor([0.0, 1.0]), torch.tensor([1.0, 2.0]))
+    loss, metrics = critic.loss(OBS, ACT, target)
+    # sum over members of the batch mean of KL(N(mu_j, s_j) || N(mu_t, s_t)), e.g. KL(N(2, 2) || N(0, 1))
+    # = log(1 / 2) + (4 + 4) / 2 - 1/2 = 2.80685: (0.5 + 0.31815) / 2 + (2.80685 + 0.125) / 2 + (0.44315 + 0.94879) / 2
+    assert loss.item() == pytest.approx(2.570969, abs=1e-5)
+    assert set(metrics) == {"q_mean", "target_q_mean", "fused_sigma"}
+    assert metrics["q_mean"].item() == pytest.approx(3.5 / 3, abs=1e-6)
+    assert metrics["target_q_mean"].item() == pytest.approx(0.5)
+    assert metrics["fused_sigma"].item() == pytest.approx(FUSED[fusion][1], abs=1e-5)
+
+
+def test_gaussian_sigma_has_a_floor_of_1e_minus_6():
+    critic = GaussianCritic(3, 1, (4,), members=1)
+    _constant_members(critic.net, [0.0, -200.0])  # softplus(-200) underflows to 0
+    _, sigma = critic(OBS, ACT)
+    torch.testing.assert_close(sigma, torch.full((1, 2), 1e-6), rtol=1e-3, atol=0)
+
+
+def test_critic_and_actor_defaults():
+    assert ScalarCritic(3, 1, (4,)).net.members == 2  # twin
+    gaussian = GaussianCritic(3, 1, (4,))
+    assert gaussian.n == 3 and gaussian.net.members == 6 and gaussian.fusion == "interpolated"
+    actors = (DeterministicActor(3, 1, (4,)), SquashedGaussianActor(3, 1, (4,)))
+    for module in (ScalarCritic(3, 1, (4,)), gaussian, *actors):
+        assert not any("LayerNorm" in type(m).__name__ for m in module.modules())
+
+
+@pytest.mark.parametrize("name", ["td3", "sac", "ctd4", "ce"])
+def test_layer_norm_reaches_every_network(name):
+    agent = build_agent(resolve(name, "Pendulum-v1", {"hidden": (4,), "layer_norm": True}), 3, 1)
+    for net in (agent.actor, agent.critic):
+        assert any("LayerNorm" in type(m).__name__ for m in net.modules()), type(net).__name__
