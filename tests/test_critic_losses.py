@@ -12,7 +12,7 @@ import torch
 from qbins.actors import DeterministicActor, SquashedGaussianActor
 from qbins.agents import build_agent
 from qbins.config import resolve
-from qbins.critics import GaussianCritic, ScalarCritic
+from qbins.critics import CategoricalCritic, GaussianCritic, ScalarCritic
 
 
 def _constant_members(net, outputs) -> None:
@@ -95,3 +95,23 @@ def test_layer_norm_reaches_every_network(name):
     agent = build_agent(resolve(name, "Pendulum-v1", {"hidden": (4,), "layer_norm": True}), 3, 1)
     for net in (agent.actor, agent.critic):
         assert any("LayerNorm" in type(m).__name__ for m in net.modules()), type(net).__name__
+
+
+@pytest.mark.parametrize(
+    "loss, want",
+    [
+        ("ce", math.log(5.0)),  # -sum t log q, q uniform 0.2
+        ("kl", math.log(2.5)),  # sum t log(t / q) = 2 * 0.5 * log(0.5 / 0.2)
+        ("hellinger", 1.0 - 2.0 * math.sqrt(0.1)),  # 1 - sum sqrt(t q)
+        ("wasserstein", 0.75),  # dz 0.5 * |CDF_q - CDF_t| = 0.5 * (0.3 + 0.6 + 0.4 + 0.2)
+    ],
+)
+def test_each_categorical_loss_name_reaches_its_own_loss(loss, want):
+    critic = CategoricalCritic(3, 1, (4,), -1.0, 1.0, 5, loss=loss, members=2)
+    _constant_members(critic.net, [0.0, 0.0])  # uniform predictions on the atoms -1, -0.5, 0, 0.5, 1
+    target = torch.tensor([[0.5, 0.5, 0.0, 0.0, 0.0]]).expand(2, 5)
+    got, metrics = critic.loss(OBS, ACT, target)
+    assert got.item() == pytest.approx(2 * want, abs=1e-6)  # summed over the 2 members of each one's batch mean
+    assert metrics["q_mean"].item() == pytest.approx(0.0, abs=1e-6)
+    assert metrics["target_q_mean"].item() == pytest.approx(-0.75)
+    assert metrics["edge_mass"].item() == pytest.approx(0.4)

@@ -217,7 +217,8 @@ def test_an_update_uses_the_randomness_update_inputs_drew(name):
     ref = copy.deepcopy(agent)
     b = random_batch(8)
     torch.manual_seed(3)
-    got = agent.update(b)["critic_loss"]
+    metrics = agent.update(b)
+    got = metrics["critic_loss"]
     torch.manual_seed(3)
     inputs, _ = ref.update_inputs(b)
     n_draws = 2 if name == "sac" else 1
@@ -227,7 +228,11 @@ def test_an_update_uses_the_randomness_update_inputs_drew(name):
         ref.alpha_opt.zero_grad()
         ref.alpha_loss(log_prob).backward()
         ref.alpha_opt.step()
-        want = ref.critic_loss(batch, ref.log_alpha.detach().exp(), draws[1])[0]
+        alpha = ref.log_alpha.detach().exp()
+        want = ref.critic_loss(batch, alpha, draws[1])[0]
+        assert set(metrics) >= {"critic_loss", "actor_loss", "alpha", "alpha_loss", "entropy", "q_mean"}
+        torch.testing.assert_close(metrics["entropy"], -log_prob.detach().mean())
+        torch.testing.assert_close(metrics["alpha"], alpha)
     else:
         want = ref.critic_loss(batch, draws[0])[0]
     torch.testing.assert_close(got, want.detach())
