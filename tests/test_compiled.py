@@ -8,9 +8,9 @@ from qbins.agents import build_agent
 from tests.test_agents import batch
 
 
-def pair(name, compile):
+def pair(name, compile, **sets):
     torch.manual_seed(0)
-    cfg = qbins.make_config(name, "Pendulum-v1", hidden=(32, 32))
+    cfg = qbins.make_config(name, "Pendulum-v1", hidden=(32, 32), **sets)
     eager, fn = build_agent(cfg, 3, 1), build_agent(cfg, 3, 1)
     fn.load_state_dict(eager.state_dict())
     fn.enable_compile(compile=compile)
@@ -37,6 +37,26 @@ def assert_same(eager, fn, m_eager, m_fn, atol):
 def test_functional_update_matches_eager(name):
     eager, fn = pair(name, compile=False)
     assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["td3", "sac"])
+def test_functional_update_applies_the_episodic_lower_bound(name):
+    """The pure update hands the batch's return-to-go to the target (a bound of 5 above every raw
+    target where the test batch has one)."""
+
+    def bound_run(agent, n=4):
+        torch.manual_seed(123)
+        return [
+            agent.update(
+                batch(seed=i)._replace(return_to_go=torch.where(batch(seed=i).return_to_go > -1e9, 5.0, -float("inf")))
+            )
+            for i in range(n)
+        ]
+
+    eager, fn = pair(name, compile=False, lower_bound="episodic")
+    m_eager, m_fn = bound_run(eager), bound_run(fn)
+    assert_same(eager, fn, m_eager, m_fn, atol=1e-6)
+    assert m_fn[0]["target_q_mean"] > run(pair(name, compile=False)[1])[0]["target_q_mean"] + 1.0
 
 
 # td3 and sac in the slow phase (each compiles twice, ~30 s on 2 cores): ce keeps the fast suite honest

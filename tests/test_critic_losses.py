@@ -100,18 +100,62 @@ def test_layer_norm_reaches_every_network(name):
 @pytest.mark.parametrize(
     "loss, want",
     [
-        ("ce", math.log(5.0)),  # -sum t log q, q uniform 0.2
-        ("kl", math.log(2.5)),  # sum t log(t / q) = 2 * 0.5 * log(0.5 / 0.2)
-        ("hellinger", 1.0 - 2.0 * math.sqrt(0.1)),  # 1 - sum sqrt(t q)
-        ("wasserstein", 0.75),  # dz 0.5 * |CDF_q - CDF_t| = 0.5 * (0.3 + 0.6 + 0.4 + 0.2)
+        ("ce", -math.log(0.1)),  # -sum t log q, q = (0.1, 0.1, 0.1, 0.1, 0.6)
+        ("kl", math.log(5.0)),  # sum t log(t / q) = 2 * 0.5 * log(0.5 / 0.1)
+        ("hellinger", 1.0 - 2.0 * math.sqrt(0.05)),  # 1 - sum sqrt(t q)
+        ("wasserstein", 1.25),  # dz 0.5 * |CDF_q - CDF_t| = 0.5 * (0.4 + 0.8 + 0.7 + 0.6)
     ],
 )
 def test_each_categorical_loss_name_reaches_its_own_loss(loss, want):
     critic = CategoricalCritic(3, 1, (4,), -1.0, 1.0, 5, loss=loss, members=2)
-    _constant_members(critic.net, [0.0, 0.0])  # uniform predictions on the atoms -1, -0.5, 0, 0.5, 1
+    _constant_members(critic.net, [0.0, 0.0])
+    with torch.no_grad():  # logits (0, 0, 0, 0, log 6) on the atoms -1, -0.5, 0, 0.5, 1
+        critic.net.layers[-1].bias[:, 0, 4] = math.log(6.0)
     target = torch.tensor([[0.5, 0.5, 0.0, 0.0, 0.0]]).expand(2, 5)
     got, metrics = critic.loss(OBS, ACT, target)
     assert got.item() == pytest.approx(2 * want, abs=1e-6)  # summed over the 2 members of each one's batch mean
-    assert metrics["q_mean"].item() == pytest.approx(0.0, abs=1e-6)
+    assert metrics["q_mean"].item() == pytest.approx(0.5, abs=1e-6)  # (-1 - 0.5 + 0 + 0.5 + 6) / 10 per sample
     assert metrics["target_q_mean"].item() == pytest.approx(-0.75)
-    assert metrics["edge_mass"].item() == pytest.approx(0.4)
+    assert metrics["edge_mass"].item() == pytest.approx(0.7)
+
+
+def test_scalar_critic_actor_value_is_the_first_member_by_default():
+    critic = ScalarCritic(3, 1, (4,))
+    _constant_members(critic.net, [0.8, 0.3])
+    torch.testing.assert_close(critic.q_value(OBS, ACT), torch.full((2,), 0.8))
+    critic = ScalarCritic(3, 1, (4,), actor_reduce="min")
+    _constant_members(critic.net, [0.8, 0.3])
+    torch.testing.assert_close(critic.q_value(OBS, ACT), torch.full((2,), 0.3))
+
+
+def test_sac_actor_sample_and_log_prob_by_hand():
+    """u = mu + sigma eps, a = tanh(u), log pi = sum_i [log N(u_i; mu_i, sigma_i) - log(1 - tanh(u_i)^2)]."""
+    actor = SquashedGaussianActor(3, 2, (4,))
+    mu, sigma, eps = (0.2, -0.1), (0.5, 2.0), (1.0, -0.5)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.zero_()
+        actor.mu.bias.copy_(torch.tensor(mu))
+        actor.log_std.bias.copy_(torch.tensor(sigma).log())
+    a, log_prob = actor.sample(torch.zeros(1, 3), torch.tensor([eps]))
+    u = [m + s * e for m, s, e in zip(mu, sigma, eps)]  # 0.7, -1.1
+    want = sum(
+        -0.5 * ((ui - m) / s) ** 2 - math.log(s) - 0.5 * math.log(2 * math.pi) - math.log(1 - math.tanh(ui) ** 2)
+        for ui, m, s in zip(u, mu, sigma)
+    )
+    torch.testing.assert_close(a, torch.tensor([[math.tanh(u[0]), math.tanh(u[1])]]))
+    assert log_prob.shape == (1,) and log_prob.item() == pytest.approx(want, abs=1e-5)
+
+
+def test_sac_actor_layers():
+    """A trunk of every hidden layer, each Linear -> (LayerNorm) -> ReLU, then the mu and log sigma heads."""
+    actor = SquashedGaussianActor(3, 2, (8, 6, 4), layer_norm=True)
+    linears = [m for m in actor.trunk.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(3, 8), (8, 6), (6, 4)]
+    kinds = [type(m).__name__ for m in actor.trunk.modules() if not isinstance(m, torch.nn.Sequential)]
+    assert kinds == ["Linear", "LayerNorm", "ReLU"] * 3
+    assert (
+        (actor.mu.in_features, actor.mu.out_features)
+        == (actor.log_std.in_features, actor.log_std.out_features)
+        == (4, 2)
+    )

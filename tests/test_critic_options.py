@@ -125,6 +125,8 @@ def test_auto_support_rule_by_hand():
         ([1.0, 2.0, 3.0, 4.0], [], 1.0, 1.0, (-16.0, 26.0)),
         # one transition
         ([3.0], [], 0.5, 0.0, (-3.0, 6.0)),
+        # G = [-1 + 4/2, 4] = [1, 4]: the last step of an episode has the largest return
+        ([-1.0, 4.0], [], 0.5, 0.0, (-4.0, 8.0)),
         # all rewards zero: the span's floor 1e-3
         ([0.0, 0.0], [], 0.9, 0.0, (-1e-3, 1e-3)),
     ],
@@ -134,7 +136,7 @@ def test_auto_support_pieces_by_hand(rewards, ends, gamma, reach, want):
 
 
 def test_auto_support_needs_a_transition():
-    with pytest.raises(ValueError, match="the automatic support needs at least one warm-up transition"):
+    with pytest.raises(ValueError, match="^the automatic support needs at least one warm-up transition$"):
         auto_support([], [], 0.99)
 
 

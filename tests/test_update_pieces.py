@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -288,6 +289,8 @@ def test_extra_state_round_trip_continues_the_same_updates(name):
     for a in (agent, fresh):
         torch.manual_seed(5)
         for i in range(2):
+            a.observe(np.full(3, 2.0 + i))  # the statistics go on from where they were
+            a.observe_reward(1.0, False)
             a.update(random_batch(8, seed=10 + i))
     for (k, p), q in zip(agent.state_dict().items(), fresh.state_dict().values()):
         assert torch.equal(p, q), k
@@ -298,3 +301,31 @@ def test_a_checkpoint_without_an_update_count_starts_counting_at_zero():
     agent.n_updates = 5
     agent.load_extra_state({})
     assert agent.n_updates == 0
+
+
+@pytest.mark.parametrize("kind", ["episodic", "vmin"])
+def test_sac_targets_have_the_lower_bounds_too(kind):
+    agent = build_agent(
+        resolve("sac", "Pendulum-v1", {"hidden": (4,), "lower_bound": kind, "v_min": 3.0, "v_max": 10.0}), 3, 1
+    )
+    _q_equals_action(agent.critic_target, offsets=(0.0, 0.0))  # Q' = a' <= 1
+    b = _batch([-1.0, 0.5], rtg=[3.0, 3.0])
+    eps, alpha = torch.tensor([[0.2], [-0.4]]), torch.tensor(0.1)
+    a_next, logp = agent.actor.sample(b.next_obs, eps)
+    raw = b.reward + 0.99 * (a_next[:, 0] - 0.1 * logp)  # both below 3
+    assert (raw < 3.0).all()
+    torch.testing.assert_close(agent._target(b, alpha, eps), torch.full((2,), 3.0))
+
+
+def test_sac_target_entropy_is_minus_the_action_dimension_unless_set():
+    assert build_agent(resolve("sac", "Pendulum-v1", {"hidden": (4,)}), 3, 4).target_entropy == -4.0
+    assert (
+        build_agent(resolve("sac", "Pendulum-v1", {"hidden": (4,), "target_entropy": -0.5}), 3, 4).target_entropy
+        == -0.5
+    )
+
+
+@pytest.mark.parametrize("name", ["td3", "sac", "ce", "ctd4"])
+def test_agents_keep_their_sizes(name):
+    agent = build_agent(resolve(name, "Pendulum-v1", {"hidden": (4,)}), 5, 2)
+    assert (agent.obs_dim, agent.act_dim) == (5, 2)
