@@ -91,10 +91,11 @@ def test_population_run_directory_is_a_single_runs(tmp_path):
     assert run.evaluate(episodes=2, seed=1_000_002).shape == (2,)
 
 
-def test_one_population_update_matches_each_agents_own():
+@pytest.mark.parametrize("name", ["ce", "sac", "ctd4"])
+def test_one_population_update_matches_each_agents_own(name):
     """The vmapped update of 3 agents equals each agent's own functional update on its own inputs
     (up to the rounding of differently shaped matmul kernels)."""
-    c = cfg()
+    c = cfg(name)
     agents, singles = [], []
     for seed in (1, 2, 3):
         torch.manual_seed(seed)
@@ -104,10 +105,15 @@ def test_one_population_update_matches_each_agents_own():
         twin.enable_compile(compile=False)
         singles.append(twin)
     pop = PopulationUpdate(agents, compile=False)
+
+    def drawn(agent, k, i):  # each seed's update draws its noise from a stream of its own
+        torch.manual_seed(100 * i + k)
+        return agent.update_inputs(batch(seed=10 * k + i))
+
     for i in range(3):
-        inputs = [a.update_inputs(batch(seed=10 * k + i)) for k, a in enumerate(agents)]
-        metrics = pop(inputs)
+        metrics = pop([drawn(a, k, i) for k, a in enumerate(agents)])
         for k, s in enumerate(singles):
+            torch.manual_seed(100 * i + k)
             own = s.update(batch(seed=10 * k + i))
             assert torch.allclose(metrics["critic_loss"][k], own["critic_loss"], rtol=1e-5)
     for a, s in zip(agents, singles):
