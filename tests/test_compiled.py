@@ -91,3 +91,77 @@ def test_bf16_autocast_update_keeps_float32_state(name):
             target = a.critic_target.target(b.next_obs, a.actor_target(b.next_obs), b.reward, b.terminated, 0.99)
         assert target.dtype == torch.float32
         assert torch.allclose(target.sum(-1), torch.ones(len(target)), atol=1e-5)  # mass still conserved
+
+
+def _fake_compile(monkeypatch, calls, fail=False, first_call_s=0.0):
+    """Replace torch.compile: record its options and return the function (after a pause on its first
+    call), or one that raises as a missing compiler does."""
+    import time
+
+    def fake(fn, **options):
+        calls.append(options)
+        state = {"first": True}
+
+        def wrapped(*args):
+            if fail:
+                raise RuntimeError("no compiler")
+            if state.pop("first", False):
+                time.sleep(first_call_s)
+            return fn(*args)
+
+        return wrapped
+
+    monkeypatch.setattr(torch, "compile", fake)
+
+
+def test_compile_false_never_calls_torch_compile(monkeypatch):
+    calls = []
+    _fake_compile(monkeypatch, calls)
+    eager, fn = pair("td3", compile=False)
+    run(fn)
+    assert calls == [] and fn.compiled.compile is False
+
+
+def test_compile_true_compiles_each_flags_step_whole_and_static_and_times_it(monkeypatch):
+    calls = []
+    _fake_compile(monkeypatch, calls, first_call_s=0.05)
+    eager, fn = pair("td3", compile=True)  # td3: a critic-only and a critic+actor step
+    assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
+    assert calls == [{"fullgraph": True, "dynamic": False}] * 2
+    assert 0.1 <= fn.compiled.compile_time_s < 60  # both first calls, each paused 0.05 s
+
+
+def test_a_failing_compiler_warns_once_and_runs_the_same_update_eagerly(monkeypatch):
+    calls = []
+    _fake_compile(monkeypatch, calls, fail=True)
+    eager, fn = pair("sac", compile=True)
+    with pytest.warns(UserWarning) as caught:
+        m_fn = run(fn)
+    msgs = [str(w.message) for w in caught if "torch.compile" in str(w.message)]
+    assert msgs == ["torch.compile is unavailable (RuntimeError: no compiler); running the update eagerly"]
+    assert fn.compiled.compile is False
+    assert_same(eager, fn, run(eager), m_fn, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["td3", "sac"])
+def test_enable_compile_compiles_unless_told_not_to(name):
+    agent = build_agent(qbins.make_config(name, "Pendulum-v1", hidden=(8,)), 3, 1)
+    agent.enable_compile()
+    assert agent.compiled is not None and agent.compiled.compile is True
+    agent.enable_compile(compile=False)
+    assert agent.compiled is not None and agent.compiled.compile is False
+    assert type(agent.compiled)(agent).compile is True  # the update classes compile by default
+
+
+def test_a_population_refuses_agents_of_other_configs():
+    from qbins.agents.compiled import PopulationUpdate
+    from qbins.errors import QbinsError
+
+    def make(name, **sets):
+        return build_agent(qbins.make_config(name, "Pendulum-v1", hidden=(8,), **sets), 3, 1)
+
+    msg = "^a population needs agents of one config that differ only in their seed$"
+    with pytest.raises(QbinsError, match=msg):
+        PopulationUpdate([make("td3"), make("td3", critic_lr=1e-3)], compile=False)
+    with pytest.raises(QbinsError, match=msg):
+        PopulationUpdate([make("td3"), make("ce")], compile=False)

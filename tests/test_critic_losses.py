@@ -159,3 +159,41 @@ def test_sac_actor_layers():
         == (actor.log_std.in_features, actor.log_std.out_features)
         == (4, 2)
     )
+
+
+def _categorical(members=2, twin_reduce="min", **kw) -> CategoricalCritic:
+    return CategoricalCritic(3, 1, (4,), -1.0, 1.0, 5, members=members, twin_reduce=twin_reduce, **kw)
+
+
+@pytest.mark.parametrize("reduce, want", [("min", 0.0), ("mean", 0.25)])
+def test_twin_categorical_q_value_reduces_the_members(reduce, want):
+    critic = _categorical(twin_reduce=reduce)
+    _constant_members(critic.net, [0.0, 0.0])
+    with torch.no_grad():  # member 0: (1, 1, 1, 1, 6) / 10 on -1 .. 1, Q = 0.5; member 1 uniform, Q = 0
+        critic.net.layers[-1].bias[0, 0, 4] = math.log(6.0)
+    torch.testing.assert_close(critic.q_value(OBS, ACT), torch.full((2,), want))
+
+
+def test_categorical_loss_sums_members_of_batch_means_and_reports_edge_mass():
+    critic = _categorical()
+    _constant_members(critic.net, [0.0, 0.0])
+    with torch.no_grad():  # both members (3, 1, 1, 1, 1) / 7: Q = (-3 - 0.5 + 0.5 + 1) / 7
+        critic.net.layers[-1].bias[:, 0, 0] = math.log(3.0)
+    obs, act = torch.zeros(3, 3), torch.zeros(3, 1)  # a batch of 3 beside 2 members
+    target = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0]]).expand(3, 5)
+    loss, metrics = critic.loss(obs, act, target)
+    assert loss.item() == pytest.approx(2 * math.log(7.0), abs=1e-5)  # CE -log(1/7) per sample
+    assert metrics["q_mean"].item() == pytest.approx(-2 / 7, abs=1e-6)
+    assert metrics["edge_mass"].item() == pytest.approx(4 / 7, abs=1e-6)  # first atom 3/7 + last 1/7
+    assert metrics["target_q_mean"].item() == pytest.approx(1.0)
+
+
+def test_agents_build_their_categorical_critic_from_the_config():
+    sets = {"hidden": (4,), "loss": "hellinger", "target": "two_hot", "n_critics": 2, "twin_reduce": "mean"}
+    critic = build_agent(resolve("ce", "Pendulum-v1", sets), 3, 1).critic
+    assert (critic.loss_name, critic.target_kind, critic.members, critic.twin_reduce) == (
+        "hellinger",
+        "two_hot",
+        2,
+        "mean",
+    )

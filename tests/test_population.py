@@ -120,6 +120,10 @@ def test_one_population_update_matches_each_agents_own(name):
         for (name, p), q in zip(a.named_parameters(), s.parameters()):
             assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), name
         assert a.n_updates == 3
+        # each agent's optimiser state is a view of its slice of the population's (what checkpoints save)
+        for key, value in a.critic_opt.state_dict()["state"].items():
+            twin = s.critic_opt.state_dict()["state"][key]
+            assert torch.allclose(value["exp_avg_sq"], twin["exp_avg_sq"], atol=1e-8) and value["step"] == twin["step"]
 
 
 def test_population_resumes_bit_identical(tmp_path, monkeypatch):

@@ -301,7 +301,6 @@ class PopulationUpdate(_Compiled):
         step = sac_step if hasattr(first, "log_alpha") else deterministic_step
         opts = ("alpha_opt", "critic_opt", "actor_opt") if step is sac_step else ("critic_opt", "actor_opt")
         super().__init__(first, step, opts, compile, population=agents)
-        self.agents = list(agents)
 
     def __call__(
         self, inputs: Sequence[tuple[tuple[Tensor, ...], bool]], flag: bool | None = None
