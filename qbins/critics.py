@@ -113,11 +113,6 @@ class CategoricalCritic(nn.Module):
         """The critic's combined distribution over the atoms, (B, K)."""
         return self._combine(torch.softmax(self.all_logits(obs, act), -1))
 
-    def forward(self, obs: Tensor, act: Tensor) -> Tensor:
-        """Log-probabilities of the combined distribution, (B, K) (the logits for one member)."""
-        logits = self.all_logits(obs, act)
-        return logits[0] if self.members == 1 else torch.log(self.probs(obs, act).clamp_min(1e-30))
-
     def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
         q = cat.expectation(self.all_logits(obs, act), self.atoms)  # (E, B)
         return q[0] if self.members == 1 else (q.min(0).values if self.twin_reduce == "min" else q.mean(0))
