@@ -46,12 +46,13 @@ def test_functional_update_applies_the_episodic_lower_bound(name):
 
     def bound_run(agent, n=4):
         torch.manual_seed(123)
-        return [
-            agent.update(
-                batch(seed=i)._replace(return_to_go=torch.where(batch(seed=i).return_to_go > -1e9, 5.0, -float("inf")))
+        out = []
+        for i in range(n):
+            b = batch(seed=i)
+            out.append(
+                agent.update(b._replace(return_to_go=torch.where(torch.isfinite(b.return_to_go), 5.0, -float("inf"))))
             )
-            for i in range(n)
-        ]
+        return out
 
     eager, fn = pair(name, compile=False, lower_bound="episodic")
     m_eager, m_fn = bound_run(eager), bound_run(fn)

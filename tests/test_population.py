@@ -117,8 +117,8 @@ def test_one_population_update_matches_each_agents_own(name):
             own = s.update(batch(seed=10 * k + i))
             assert torch.allclose(metrics["critic_loss"][k], own["critic_loss"], rtol=1e-5)
     for a, s in zip(agents, singles):
-        for (name, p), q in zip(a.named_parameters(), s.parameters()):
-            assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), name
+        for (param, p), q in zip(a.named_parameters(), s.parameters()):
+            assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), param
         assert a.n_updates == 3
         # each agent's optimiser state is a view of its slice of the population's (what checkpoints save)
         for key, value in a.critic_opt.state_dict()["state"].items():
