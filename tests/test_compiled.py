@@ -166,3 +166,31 @@ def test_a_population_refuses_agents_of_other_configs():
         PopulationUpdate([make("td3"), make("td3", critic_lr=1e-3)], compile=False)
     with pytest.raises(QbinsError, match=msg):
         PopulationUpdate([make("td3"), make("ce")], compile=False)
+
+
+@pytest.mark.parametrize("compile, compiled", [(True, True), (False, False), ("auto", False)])
+def test_build_agent_compiles_only_at_compile_true(compile, compiled):
+    # compile=auto is the training loop's to resolve (it knows the run's length)
+    for name in ("td3", "sac"):
+        agent = build_agent(qbins.make_config(name, "Pendulum-v1", hidden=(8,), compile=compile), 3, 1)
+        assert (agent.compiled is not None) is compiled, name
+        assert not compiled or agent.compiled.compile is True
+
+
+def test_fp32_builds_without_a_precision_warning(recwarn):
+    agent = build_agent(qbins.make_config("ce", "Pendulum-v1", hidden=(8,)), 3, 1)
+    assert agent.precision == "fp32" and not [w for w in recwarn if "precision" in str(w.message)]
+
+
+def test_many_agents_per_process_raise_dynamos_cache_limits_but_never_lower_them(monkeypatch):
+    from qbins.agents.compiled import _allow_many_graphs
+
+    cfg = torch._dynamo.config
+    monkeypatch.setattr(cfg, "cache_size_limit", 8)
+    monkeypatch.setattr(cfg, "accumulated_cache_size_limit", 256)
+    _allow_many_graphs()
+    assert (cfg.cache_size_limit, cfg.accumulated_cache_size_limit) == (512, 4096)
+    monkeypatch.setattr(cfg, "cache_size_limit", 1000)
+    monkeypatch.setattr(cfg, "accumulated_cache_size_limit", 5000)
+    _allow_many_graphs()
+    assert (cfg.cache_size_limit, cfg.accumulated_cache_size_limit) == (1000, 5000)

@@ -13,6 +13,7 @@ from qbins.actors import DeterministicActor, SquashedGaussianActor
 from qbins.agents import build_agent
 from qbins.config import resolve
 from qbins.critics import CategoricalCritic, GaussianCritic, ScalarCritic
+from qbins.errors import QbinsError
 
 
 def _constant_members(net, outputs) -> None:
@@ -186,6 +187,29 @@ def test_categorical_loss_sums_members_of_batch_means_and_reports_edge_mass():
     assert metrics["q_mean"].item() == pytest.approx(-2 / 7, abs=1e-6)
     assert metrics["edge_mass"].item() == pytest.approx(4 / 7, abs=1e-6)  # first atom 3/7 + last 1/7
     assert metrics["target_q_mean"].item() == pytest.approx(1.0)
+
+
+def test_categorical_critic_defaults_and_members():
+    critic = CategoricalCritic(3, 1, (4,), -1.0, 1.0, 5)
+    assert (critic.members, critic.net.members, critic.twin_reduce) == (1, 1, "min")
+    assert (critic.loss_name, critic.target_kind, critic.sigma_ratio) == ("ce", "c51", 0.75)
+    assert not any("LayerNorm" in type(m).__name__ for m in critic.modules())
+    with pytest.raises(QbinsError, match=r"^n_critics=3 is invalid for a categorical critic: allowed 1, 2$"):
+        CategoricalCritic(3, 1, (4,), -1.0, 1.0, 5, members=3)
+
+
+def test_categorical_agents_take_sigma_and_the_neutral_start_from_the_config():
+    torch.manual_seed(0)
+    sets = {"hidden": (4,), "v_min": -10.0, "v_max": 10.0, "num_atoms": 21, "target": "hl_gauss", "hl_gauss_sigma": 1.5}
+    neutral = build_agent(
+        resolve("ce", "Pendulum-v1", {**sets, "critic_init": "neutral", "critic_init_value": 3.0}), 3, 1
+    )
+    assert neutral.critic.sigma_ratio == 1.5
+    obs, act = torch.randn(64, 3), torch.rand(64, 1) * 2 - 1
+    q = neutral.critic.q_value(obs, act)
+    assert (q - 3.0).abs().max().item() < 0.1  # a near-constant first prediction at critic_init_value
+    default = build_agent(resolve("ce", "Pendulum-v1", {**sets, "critic_init": "default"}), 3, 1)
+    assert (default.critic.q_value(obs, act) - 3.0).abs().min().item() > 1.0  # an untouched output layer
 
 
 def test_agents_build_their_categorical_critic_from_the_config():

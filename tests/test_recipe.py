@@ -286,8 +286,37 @@ def test_scaled_batch_is_divided_by_the_scale_of_the_moment():
     mean, std = np.array([2.0, 1.0]), np.sqrt(np.array([1.0, 1.0]) + 1e-8)
     np.testing.assert_allclose(out.obs.numpy(), ((np.array([[2.0, 1.0]]) - mean) / std), rtol=1e-6)
     np.testing.assert_allclose(out.next_obs.numpy(), ((np.array([[1.0, 1.0]]) - mean) / std), rtol=1e-6)
-    metrics = agent.task_units({"q_mean": torch.tensor(2.0), "critic_loss": torch.tensor(2.0)})
+    metrics = agent.task_units(
+        {"q_mean": torch.tensor(2.0), "target_q_mean": torch.tensor(-1.0), "critic_loss": torch.tensor(2.0)}
+    )
     assert metrics["q_mean"].item() == pytest.approx(2.0 * scale) and metrics["critic_loss"].item() == 2.0
+    assert metrics["target_q_mean"].item() == pytest.approx(-1.0 * scale)
+
+
+@pytest.mark.parametrize("name", ["sac", "sac_ce", "td3"])
+def test_without_the_ingredients_an_agent_keeps_no_statistics_and_prepares_nothing(name):
+    agent = build_agent(
+        resolve(name, "Pendulum-v1", {"hidden": (8,), "support": "fixed"} if name == "sac_ce" else {"hidden": (8,)}),
+        2,
+        1,
+    )
+    for r, o in [(40.0, [10.0, 0.0]), (-20.0, [30.0, 20.0])]:
+        agent.observe(o)
+        agent.observe_reward(r, False)
+    assert agent.obs_normaliser is None and agent.reward_scaler is None
+    assert not {"obs_mean", "obs_std", "value_scale"} & set(agent.state_dict())  # older checkpoints load as before
+    batch = Batch(
+        torch.tensor([[2.0, 1.0]]),
+        torch.zeros(1, 1),
+        torch.tensor([6.0]),
+        torch.tensor([[1.0, 1.0]]),
+        torch.zeros(1),
+        torch.tensor([-3.0]),
+    )
+    out = agent.prepare(batch)
+    assert all(torch.equal(a, b) for a, b in zip(out, batch))
+    metrics = {"q_mean": torch.tensor(2.0), "target_q_mean": torch.tensor(-1.0)}
+    assert agent.task_units(metrics) == metrics
 
 
 def test_obs_norm_is_applied_when_acting():

@@ -102,16 +102,65 @@ def test_twin_critics_bootstrap_from_the_smaller():
     assert y.item() == pytest.approx(0.99 * (0.5 - 0.4), abs=1e-5)
 
 
-@pytest.mark.parametrize("kind", ["episodic", "vmin"])
+@pytest.mark.parametrize("kind", ["episodic", "vmin", "none"])
 def test_lower_bounds_raise_the_target(kind):
     agent = _td3(target_noise=0.0, lower_bound=kind, v_min=-0.2)
     _constant_actor(agent.actor_target, -0.9)  # y = r + 0.99 * -0.9
     b = _batch([-1.0, 2.0], rtg=[0.25, 0.25])
     y = agent._target(b, torch.zeros(2, 1))
-    floor = 0.25 if kind == "episodic" else -0.2
     raw = torch.tensor([-1.0 - 0.891, 2.0 - 0.891])
+    if kind == "none":  # neither the finite return-to-go nor v_min raises it
+        torch.testing.assert_close(y, raw)
+        return
+    floor = 0.25 if kind == "episodic" else -0.2
     torch.testing.assert_close(y, torch.maximum(raw, torch.tensor(floor)))  # the first is raised, not the second
     assert y[0].item() == pytest.approx(floor)
+
+
+def test_the_vmin_bound_of_a_categorical_agent_is_its_target_critics_lowest_atom():
+    # the automatic support moves the atoms away from cfg.v_min: the bound follows the target critic's
+    agent = build_agent(resolve("ce", "Pendulum-v1", {"hidden": (4,), "lower_bound": "vmin", "v_min": -10.0}), 3, 1)
+    agent.set_support(-4.0, 6.0)
+    b = _batch([0.0, 1.0, 2.0])
+    torch.testing.assert_close(agent.lower_bound(b), torch.full((3,), -4.0))
+    with torch.no_grad():  # the target critic's atoms, not the online critic's
+        agent.critic_target.atoms.copy_(torch.linspace(-3.0, 6.0, agent.critic_target.atoms.shape[0]))
+    torch.testing.assert_close(agent.lower_bound(b), torch.full((3,), -3.0))
+    # a scalar critic has no atoms: cfg.v_min
+    torch.testing.assert_close(_td3(lower_bound="vmin", v_min=-0.2).lower_bound(b), torch.full((3,), -0.2))
+
+
+@pytest.mark.parametrize("name", ["td3", "sac", "ce", "ctd4"])
+def test_target_networks_need_no_gradient(name):
+    agent = build_agent(resolve(name, "Pendulum-v1", {"hidden": (4,)}), 3, 1)
+    targets = [m for n, m in agent.named_children() if n.endswith("_target")]
+    assert targets and all(not p.requires_grad for m in targets for p in m.parameters())
+    assert all(p.requires_grad for p in agent.critic.parameters())
+
+
+def test_an_agent_moves_with_its_networks():
+    agent = build_agent(resolve("sac_ce", "Pendulum-v1", {"hidden": (4,)}), 3, 1).to(torch.float64)
+    assert {p.dtype for p in agent.parameters()} == {torch.float64}
+    assert agent.critic.atoms.dtype == torch.float64 and agent.device == torch.device("cpu")
+
+
+def test_adam_is_fused_and_falls_back_to_foreach_without_a_fused_kernel(monkeypatch):
+    from qbins.agents.base import adam
+
+    w = torch.nn.Parameter(torch.zeros(3))
+    opt = adam([w], lr=0.01)
+    assert opt.defaults["fused"] is True and opt.defaults["lr"] == 0.01
+    real = torch.optim.Adam
+
+    def no_fused(params, **kw):
+        if kw.get("fused"):
+            raise RuntimeError("no fused kernel here")
+        return real(params, **kw)
+
+    monkeypatch.setattr(torch.optim, "Adam", no_fused)
+    opt = adam([w], lr=0.02)
+    assert opt.defaults["foreach"] is True and not opt.defaults["fused"] and opt.defaults["lr"] == 0.02
+    assert opt.param_groups[0]["params"] == [w]
 
 
 def test_sac_target_carries_the_entropy_term_by_hand():
