@@ -132,10 +132,11 @@ def test_compile_true_compiles_each_flags_step_whole_and_static_and_times_it(mon
     assert 0.1 <= fn.compiled.compile_time_s < 60  # both first calls, each paused 0.05 s
 
 
-def test_a_failing_compiler_warns_once_and_runs_the_same_update_eagerly(monkeypatch):
+@pytest.mark.parametrize("name, sets", [("sac", {}), ("td3", {"policy_delay": 1})])  # td3: the actor at every update
+def test_a_failing_compiler_warns_once_and_runs_the_same_update_eagerly(monkeypatch, name, sets):
     calls = []
     _fake_compile(monkeypatch, calls, fail=True)
-    eager, fn = pair("sac", compile=True)
+    eager, fn = pair(name, compile=True, **sets)
     with pytest.warns(UserWarning) as caught:
         m_fn = run(fn)
     msgs = [str(w.message) for w in caught if "torch.compile" in str(w.message)]
