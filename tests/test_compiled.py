@@ -183,15 +183,13 @@ def test_fp32_builds_without_a_precision_warning(recwarn):
     assert agent.precision == "fp32" and not [w for w in recwarn if "precision" in str(w.message)]
 
 
-def test_many_agents_per_process_raise_dynamos_cache_limits_but_never_lower_them(monkeypatch):
+def test_many_agents_per_process_raise_dynamos_cache_limits_but_never_lower_them():
     from qbins.agents.compiled import _allow_many_graphs
 
-    cfg = torch._dynamo.config
-    monkeypatch.setattr(cfg, "cache_size_limit", 8)
-    monkeypatch.setattr(cfg, "accumulated_cache_size_limit", 256)
-    _allow_many_graphs()
-    assert (cfg.cache_size_limit, cfg.accumulated_cache_size_limit) == (512, 4096)
-    monkeypatch.setattr(cfg, "cache_size_limit", 1000)
-    monkeypatch.setattr(cfg, "accumulated_cache_size_limit", 5000)
-    _allow_many_graphs()
-    assert (cfg.cache_size_limit, cfg.accumulated_cache_size_limit) == (1000, 5000)
+    cfg = torch._dynamo.config  # config.patch restores the process's limits afterwards
+    with cfg.patch(cache_size_limit=8, accumulated_cache_size_limit=256):
+        _allow_many_graphs()
+        assert (cfg.cache_size_limit, cfg.accumulated_cache_size_limit) == (512, 4096)
+    with cfg.patch(cache_size_limit=1000, accumulated_cache_size_limit=5000):
+        _allow_many_graphs()
+        assert (cfg.cache_size_limit, cfg.accumulated_cache_size_limit) == (1000, 5000)
