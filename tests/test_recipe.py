@@ -266,13 +266,9 @@ def test_scaled_support_learns_the_same_on_rewards_times_100():
     torch.testing.assert_close(q100, 100 * q1, rtol=1e-3, atol=1e-2)
 
 
-def test_scaled_batch_is_divided_by_the_scale_of_the_moment():
-    cfg = resolve("sac", "Pendulum-v1", {"reward_scale": "auto", "obs_norm": True, "hidden": (8,)})
-    agent = build_agent(cfg, 2, 1)
-    for r, o in [(4.0, [1.0, 0.0]), (-2.0, [3.0, 2.0])]:
-        agent.observe(o)
-        agent.observe_reward(r, False)
-    batch = Batch(
+def _raw_batch() -> Batch:
+    """One transition as the buffer stores it: obs (2, 1), reward 6, next obs (1, 1), return-to-go -3."""
+    return Batch(
         torch.tensor([[2.0, 1.0]]),
         torch.zeros(1, 1),
         torch.tensor([6.0]),
@@ -280,6 +276,15 @@ def test_scaled_batch_is_divided_by_the_scale_of_the_moment():
         torch.zeros(1),
         torch.tensor([-3.0]),
     )
+
+
+def test_scaled_batch_is_divided_by_the_scale_of_the_moment():
+    cfg = resolve("sac", "Pendulum-v1", {"reward_scale": "auto", "obs_norm": True, "hidden": (8,)})
+    agent = build_agent(cfg, 2, 1)
+    for r, o in [(4.0, [1.0, 0.0]), (-2.0, [3.0, 2.0])]:
+        agent.observe(o)
+        agent.observe_reward(r, False)
+    batch = _raw_batch()
     out = agent.prepare(batch)
     scale = agent.reward_scaler.scale
     assert out.reward.item() == pytest.approx(6.0 / scale) and out.return_to_go.item() == pytest.approx(-3.0 / scale)
@@ -293,26 +298,15 @@ def test_scaled_batch_is_divided_by_the_scale_of_the_moment():
     assert metrics["target_q_mean"].item() == pytest.approx(-1.0 * scale)
 
 
-@pytest.mark.parametrize("name", ["sac", "sac_ce", "td3"])
-def test_without_the_ingredients_an_agent_keeps_no_statistics_and_prepares_nothing(name):
-    agent = build_agent(
-        resolve(name, "Pendulum-v1", {"hidden": (8,), "support": "fixed"} if name == "sac_ce" else {"hidden": (8,)}),
-        2,
-        1,
-    )
+@pytest.mark.parametrize("name, sets", [("sac", {}), ("sac_ce", {"support": "fixed"}), ("td3", {})])
+def test_without_the_ingredients_an_agent_keeps_no_statistics_and_prepares_nothing(name, sets):
+    agent = build_agent(resolve(name, "Pendulum-v1", {"hidden": (8,), **sets}), 2, 1)
     for r, o in [(40.0, [10.0, 0.0]), (-20.0, [30.0, 20.0])]:
         agent.observe(o)
         agent.observe_reward(r, False)
     assert agent.obs_normaliser is None and agent.reward_scaler is None
     assert not {"obs_mean", "obs_std", "value_scale"} & set(agent.state_dict())  # older checkpoints load as before
-    batch = Batch(
-        torch.tensor([[2.0, 1.0]]),
-        torch.zeros(1, 1),
-        torch.tensor([6.0]),
-        torch.tensor([[1.0, 1.0]]),
-        torch.zeros(1),
-        torch.tensor([-3.0]),
-    )
+    batch = _raw_batch()
     out = agent.prepare(batch)
     assert all(torch.equal(a, b) for a, b in zip(out, batch))
     metrics = {"q_mean": torch.tensor(2.0), "target_q_mean": torch.tensor(-1.0)}

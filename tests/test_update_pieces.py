@@ -102,19 +102,18 @@ def test_twin_critics_bootstrap_from_the_smaller():
     assert y.item() == pytest.approx(0.99 * (0.5 - 0.4), abs=1e-5)
 
 
-@pytest.mark.parametrize("kind", ["episodic", "vmin", "none"])
-def test_lower_bounds_raise_the_target(kind):
+@pytest.mark.parametrize("kind, floor", [("episodic", 0.25), ("vmin", -0.2), ("none", None)])
+def test_lower_bounds_raise_the_target(kind, floor):
     agent = _td3(target_noise=0.0, lower_bound=kind, v_min=-0.2)
     _constant_actor(agent.actor_target, -0.9)  # y = r + 0.99 * -0.9
     b = _batch([-1.0, 2.0], rtg=[0.25, 0.25])
     y = agent._target(b, torch.zeros(2, 1))
     raw = torch.tensor([-1.0 - 0.891, 2.0 - 0.891])
-    if kind == "none":  # neither the finite return-to-go nor v_min raises it
+    if floor is None:  # 'none': neither the finite return-to-go nor v_min raises it
         torch.testing.assert_close(y, raw)
-        return
-    floor = 0.25 if kind == "episodic" else -0.2
-    torch.testing.assert_close(y, torch.maximum(raw, torch.tensor(floor)))  # the first is raised, not the second
-    assert y[0].item() == pytest.approx(floor)
+    else:  # the first is raised, not the second
+        torch.testing.assert_close(y, torch.maximum(raw, torch.tensor(floor)))
+        assert y[0].item() == pytest.approx(floor)
 
 
 def test_the_vmin_bound_of_a_categorical_agent_is_its_target_critics_lowest_atom():
