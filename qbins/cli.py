@@ -124,9 +124,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from qbins.analysis.published import mujoco_report
 
-    if not Path(args.study_dir).is_dir():
-        raise QbinsError(f"study directory {args.study_dir!r} does not exist")
-    text = mujoco_report(args.study_dir, args.step, figure=args.figure, markdown=args.markdown)
+    for d in (args.study_dir, *args.also):
+        if not Path(d).is_dir():
+            raise QbinsError(f"study directory {d!r} does not exist")
+    text = mujoco_report(args.study_dir, args.step, figure=args.figure, markdown=args.markdown, also=args.also)
     if args.markdown:
         from qbins import io
 
@@ -405,6 +406,13 @@ def _add_analysis(sub) -> None:
     cp.add_argument("--markdown", default=None, help="also write the tables to this Markdown file")
     cp.add_argument(
         "--figure", default=None, help="write the rliable performance profiles to this PNG (linked from --markdown)"
+    )
+    cp.add_argument(
+        "--also",
+        nargs="+",
+        default=[],
+        metavar="STUDY_DIR",
+        help="studies whose runs join the comparison under their own labels (e.g. the committed sac beside new agents)",
     )
     cp.set_defaults(func=_compare)
 

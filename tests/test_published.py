@@ -353,17 +353,124 @@ def test_the_screening_selection_rule_by_hand():
     }
 
 
-def test_the_selection_waits_for_every_candidate_on_every_task():
-    from qbins.analysis.published import selection_lines
+def _scores(cells: dict[tuple[str, str], list[float]], first_seed: int = 1) -> pd.DataFrame:
+    """Long normalised scores from ``{(label, task): [value per seed]}`` (seeds from ``first_seed``)."""
+    rows = [
+        dict(label=lab, task=task, seed=first_seed + i, value=v)
+        for (lab, task), vals in cells.items()
+        for i, v in enumerate(vals)
+    ]
+    return pd.DataFrame(rows)
 
-    agg = pd.DataFrame(
-        dict(algorithm=["sac_ce", "sac_ce_scaled_a", "sac_matched"], iqm=[0.40, 0.395, 0.9], iqm_lo=0.1, iqm_hi=1.0)
+
+def test_the_selection_reads_only_the_screenings_tasks_and_seeds():
+    """The rule is fixed on seeds 1-3 of Hopper and Walker2d: the verdict's later runs of the chosen
+    variant (seeds 4-10, HalfCheetah) and the controls must not move it."""
+    from qbins.analysis.published import selection
+
+    ladder = {"sac_ce": 0, "sac_ce_scaled_a": 1}
+    screen = {
+        ("sac_ce", "Hopper"): [0.50, 0.40, 0.45],
+        ("sac_ce", "Walker2d"): [0.30, 0.35, 0.40],
+        ("sac_ce_scaled_a", "Hopper"): [0.60, 0.70, 0.65],
+        ("sac_ce_scaled_a", "Walker2d"): [0.55, 0.50, 0.60],
+        ("sac_matched", "Hopper"): [2.0, 2.0, 2.0],  # a control is no candidate, however high
+        ("sac_matched", "Walker2d"): [2.0, 2.0, 2.0],
+    }
+    lines, chosen = selection(_scores(screen), ladder)
+    assert chosen == "sac_ce_scaled_a" and lines[-1].startswith("Chosen: sac_ce_scaled_a (")
+    flat = np.sort(screen[("sac_ce_scaled_a", "Hopper")] + screen[("sac_ce_scaled_a", "Walker2d")])
+    iqm = flat[1:5].mean()  # 6 runs: rliable's IQM trims 25% each side, the middle 4 by hand here
+    assert f"| sac_ce_scaled_a | 1 | {iqm:.3f} | [" in "\n".join(lines)
+    later = pd.concat(
+        [
+            _scores(screen),
+            _scores({("sac_ce", "Hopper"): [5.0] * 7, ("sac_ce", "Walker2d"): [5.0] * 7}, first_seed=4),
+            _scores({("sac_ce", "HalfCheetah"): [5.0] * 5, ("sac_ce_scaled_a", "HalfCheetah"): [0.0] * 5}),
+        ]
     )
-    lines = selection_lines(agg, ["sac_ce", "sac_ce_scaled_a", "sac_matched"])
-    assert lines[-1].startswith("Chosen: sac_ce (")  # the control is not a candidate; 0.005 below ties
-    assert "| sac_ce_scaled_a | 1 | 0.395 | [0.100, 1.000] |" in lines
-    assert selection_lines(agg, ["sac_ce", "sac_ce_scaled", "sac_ce_scaled_a"])[-1] == (
-        "Not yet: waiting for 3 seeds on every task of sac_ce_scaled."
+    assert selection(later, ladder) == (lines, chosen)
+    # seed 3 missing on one task: the rule waits, naming who
+    short = _scores(screen)
+    short = short[~((short.label == "sac_ce") & (short.task == "Walker2d") & (short.seed == 3))]
+    lines, chosen = selection(short, ladder)
+    assert chosen is None and lines[-1] == "Not yet: waiting for seeds 1-3 on Hopper and Walker2d of sac_ce."
+    # seeds 4-5 do not stand in for a missing seed 3
+    assert selection(pd.concat([short, _scores({("sac_ce", "Walker2d"): [0.4, 0.4]}, first_seed=4)]), ladder)[1] is None
+    assert selection(_scores({("ce_plus", "Hopper"): [0.1, 0.2, 0.3]}), ladder) == ([], None)
+
+
+def test_each_scaled_candidate_has_its_matched_control_in_the_grid():
+    """The matched control keeps every non-critic ingredient and turns ``support=scaled`` into the same
+    reward scale; sac_ce's (support=auto) is plain sac."""
+    from qbins.analysis.published import matched_control, recipe_candidates
+    from qbins.study.grid import RECIPE_VARIANTS, matched_sets
+
+    assert matched_sets(dict(support="scaled", obs_norm=True, gamma="auto", init_alpha=1.0)) == dict(
+        obs_norm=True, gamma="auto", init_alpha=1.0, reward_scale="auto"
     )
-    assert selection_lines(agg, ["sac_ce", "sac_ce_scaled_a"], missing=["Walker2d"])[-1].startswith("Not yet:")
-    assert selection_lines(agg, ["ce_plus", "sac"]) == []
+    assert matched_sets(dict(support="auto", obs_norm=True)) == dict(obs_norm=True)
+    assert matched_control("sac_ce_scaled_obs_gamma") == (
+        "sac_matched",
+        dict(obs_norm=True, gamma="auto", reward_scale="auto"),
+    )
+    assert matched_control("sac_ce_scaled_obs")[0] == "sac_matched_scaled_obs"
+    assert matched_control("sac_ce_scaled")[0] == "sac_matched_scaled"
+    assert matched_control("sac_ce_scaled_a")[0] == "sac_matched_scaled_a"
+    assert matched_control("sac_ce") == ("sac", {})
+    for lab in recipe_candidates():
+        control, want = matched_control(lab)
+        assert control == "sac" or RECIPE_VARIANTS[control] == ("sac", want)
+    variants = {"x": ("sac_ce", dict(support="scaled", gamma="auto")), "y": ("sac", dict(reward_scale="auto"))}
+    assert matched_control("x", variants) == (None, dict(gamma="auto", reward_scale="auto"))
+
+
+def test_the_verdict_against_the_matched_control_and_sac_by_hand():
+    from scipy import stats as sps
+
+    from qbins.analysis.published import probability_of_improvement, verdict_lines
+
+    rng = np.random.default_rng(0)
+    tasks = ("HalfCheetah", "Hopper", "Walker2d")
+    runs = (("sac_ce_scaled_obs_gamma", 3000.0, 5), ("sac_matched", 2000.0, 5), ("sac", 1000.0, 4))
+    raw = {(lab, t): list(rng.normal(loc, 100.0, n)) for lab, loc, n in runs for t in tasks}
+    ours = _scores(raw)
+    mats = {
+        lab: np.stack([np.asarray(raw[(lab, t)]) / 3000 for t in tasks], axis=1)
+        for lab in ("sac_ce_scaled_obs_gamma", "sac_matched", "sac")
+    }
+    text = "\n".join(verdict_lines(ours, mats, "sac_ce_scaled_obs_gamma"))
+    assert "| task | sac_ce_scaled_obs_gamma | sac_matched (matched) | Welch | sac | Welch |" in text
+    a, b, c = (np.asarray(raw[(lab, "Hopper")]) for lab in ("sac_ce_scaled_obs_gamma", "sac_matched", "sac"))
+    p_ab, p_ac = sps.ttest_ind(a, b, equal_var=False).pvalue, sps.ttest_ind(a, c, equal_var=False).pvalue
+    d_ab = (a.mean() - b.mean()) / np.sqrt((a.var(ddof=1) + b.var(ddof=1)) / 2)
+    row = next(line for line in text.splitlines() if line.startswith("| Hopper |"))
+    assert f"| {a.mean():,.0f} / " in row and f"(5) | {b.mean():,.0f} / " in row and f"(4) | p = {p_ac:.3f}" in row
+    assert f"p = {p_ab:.3f}, d = {d_ab:+.2f}" in row
+    for other in ("sac_matched", "sac"):
+        p, lo, hi = probability_of_improvement(mats["sac_ce_scaled_obs_gamma"], mats[other])
+        assert f"P(sac_ce_scaled_obs_gamma > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}" in text
+    # without sac's study joined: the control only; without the aggregate: P waits
+    text = "\n".join(verdict_lines(ours[ours.label != "sac"], {}, "sac_ce_scaled_obs_gamma"))
+    assert "| sac |" not in text and "Welch | sac" not in text
+    assert "P(sac_ce_scaled_obs_gamma > sac_matched): not yet" in text and "> sac)" not in text
+    assert verdict_lines(ours[ours.label != "sac_matched"], mats, "sac_ce_scaled_obs_gamma")[-1] == (
+        "Not yet: no task has runs of both sac_ce_scaled_obs_gamma and sac_matched."
+    )
+
+
+def test_compare_also_joins_another_study_and_refuses_a_label_in_both(tmp_path, capsys):
+    from qbins.cli import main
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    one, _ = _study_from_committed(tmp_path / "a", {"ce_plus": [1, 2, 3]})
+    two, _ = _study_from_committed(tmp_path / "b", {"sac": [1, 2, 3]})
+    page = tmp_path / "page.md"
+    assert main(["compare", str(one), "--also", str(two), "--markdown", str(page)]) == 0
+    text = page.read_text()
+    assert "| Hopper | qbins sac |" in text and "| Hopper | qbins ce_plus |" in text and "P(ce_plus > sac) = " in text
+    with pytest.raises(QbinsError, match=r"--also .*: labels \['ce_plus'\] are in two studies"):
+        published.mujoco_report(one, also=(one,))
+    assert main(["compare", str(one), "--also", str(tmp_path / "nowhere")]) != 0
+    assert capsys.readouterr().err.strip().endswith(f"study directory {str(tmp_path / 'nowhere')!r} does not exist")

@@ -132,7 +132,8 @@ def _fmt(row) -> str:
 
 def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float], figure, markdown=None) -> list[str]:
     """rliable's aggregates of the agents that ran every task, normalised to random = 0 and the
-    published SAC at 1M = 1, P(ce_plus > sac / td3), and the performance profile figure."""
+    published SAC at 1M = 1, P(ce_plus > sac / td3), the recipe screening's selection and verdict
+    where the study holds them, and the performance profile figure."""
     random = meta["random"]["scores"]
     scores = normalise(ours, random, reference)
     # a (agent, task) cell with fewer seeds stays out: its bootstrap would be degenerate (one run) and
@@ -142,9 +143,8 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
     enough = per[per >= AGGREGATE_MIN_SEEDS].index
     mats, tasks, _ = score_matrices(scores[pd.MultiIndex.from_frame(scores[["label", "task"]]).isin(enough)])
     if not mats:
-        empty = pd.DataFrame(columns=["algorithm"])
         return [f"Not yet: no agent has {AGGREGATE_MIN_SEEDS} or more runs on every task of the study."] + (
-            selection_lines(empty, scores.label.unique())
+            selection(scores)[0]
         )
     agg = aggregates(mats)
     fewest = per.unstack(fill_value=0).reindex(columns=tasks, fill_value=0).min(axis=1)
@@ -168,7 +168,10 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
         "",
         *aggregate_table(agg),
     ]
-    lines += selection_lines(agg, scores.label.unique(), missing)
+    chosen_lines, chosen = selection(scores)
+    lines += chosen_lines
+    if chosen is not None:
+        lines += verdict_lines(ours, mats, chosen)
     for other in ("sac", "td3"):
         if "ce_plus" in mats and other in mats:
             p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
@@ -200,24 +203,34 @@ def select_variant(iqm: dict[str, float], ingredients: dict[str, int], tie: floa
     return min(tied, key=lambda lab: ingredients[lab])  # min keeps the first of equal counts
 
 
-def selection_lines(
-    agg: pd.DataFrame, labels, missing: list[str] = (), candidates: dict[str, int] | None = None
-) -> list[str]:
-    """Markdown: the screening's selection rule applied to ``aggregates``' table, once every candidate
-    that ran (``labels``: the study's) is in it and no task of the study is ``missing`` from it;
-    nothing for a study without candidates."""
+SCREENING_TASKS = ("Hopper", "Walker2d")  # the recipe screening's tasks and seeds (docs/mujoco.md)
+SCREENING_SEEDS = (1, 2, 3)
+
+
+def selection(scores: pd.DataFrame, candidates: dict[str, int] | None = None) -> tuple[list[str], str | None]:
+    """The screening's selection rule on normalised ``scores`` (task, label, seed, value): Markdown
+    lines and the chosen label. Only the screening's tasks and seeds count, so the verdict's further
+    runs of the chosen variant never move the choice; a study without candidates gets ``([], None)``,
+    and one where a candidate that ran lacks a screening seed on a screening task gets a "Not yet"
+    line naming it and ``None``."""
     candidates = recipe_candidates() if candidates is None else candidates
-    ran = {lab: n for lab, n in candidates.items() if lab in set(labels)}
+    ran = {lab: n for lab, n in candidates.items() if lab in set(scores.label)}
     if not ran:
-        return []
+        return [], None
     lines = ["", "### Selection (the recipe screening's rule)", ""]
-    rows = agg.set_index("algorithm")
-    waiting = [lab for lab in ran if lab not in rows.index or missing]
+    s = scores[scores.label.isin(ran) & scores.task.isin(SCREENING_TASKS) & scores.seed.isin(SCREENING_SEEDS)]
+    have = s.groupby(["label", "task"]).seed.nunique()
+    waiting = [lab for lab in ran if any(have.get((lab, t), 0) < len(SCREENING_SEEDS) for t in SCREENING_TASKS)]
     if waiting:
-        return [*lines, f"Not yet: waiting for {AGGREGATE_MIN_SEEDS} seeds on every task of {', '.join(waiting)}."]
+        where = f"seeds {SCREENING_SEEDS[0]}-{SCREENING_SEEDS[-1]} on {' and '.join(SCREENING_TASKS)}"
+        return [*lines, f"Not yet: waiting for {where} of {', '.join(waiting)}."], None
+    mats, _, _ = score_matrices(s)
+    rows = aggregates(mats).set_index("algorithm")
     chosen = select_variant({lab: float(rows.loc[lab, "iqm"]) for lab in ran}, ran)
     return [
         *lines,
+        f"Over {' and '.join(SCREENING_TASKS)}, seeds {', '.join(map(str, SCREENING_SEEDS))} (normalised as above):",
+        "",
         "| variant | ingredients | IQM | 95% CI |",
         "|---|---|---|---|",
         *(
@@ -227,7 +240,69 @@ def selection_lines(
         ),
         "",
         f"Chosen: {chosen} (the highest IQM; IQMs within {SELECTION_TIE} of it tie, won by fewer ingredients).",
+    ], chosen
+
+
+def matched_control(chosen: str, variants: dict | None = None) -> tuple[str | None, dict]:
+    """The label of ``chosen``'s matched control among the recipe variants (``sac`` with
+    ``matched_sets`` of its settings; plain ``sac`` where that is no setting at all), None where the
+    grid has none; and those settings."""
+    from qbins.study.grid import RECIPE_VARIANTS, matched_sets
+
+    variants = RECIPE_VARIANTS if variants is None else variants
+    want = matched_sets(variants[chosen][1])
+    found = [lab for lab, (agent, sets) in variants.items() if agent == "sac" and dict(sets) == want]
+    return (found[0] if found else "sac" if not want else None), want
+
+
+def _cell(v) -> str:
+    s = summary(v)
+    ci = f"[{s['ci_lo']:,.0f}, {s['ci_hi']:,.0f}]" if np.isfinite(s["ci_lo"]) else "-"
+    return f"{s['mean']:,.0f} / {s['iqm']:,.0f} / {ci} ({s['seeds']})"
+
+
+def _welch_cell(a, b) -> str:
+    t = stats.welch_test(a, b)
+    return f"p = {t['p']:.3f}, d = {t['effect']:+.2f}" if not t["reason"] else t["reason"]
+
+
+def verdict_lines(ours: pd.DataFrame, mats: dict[str, np.ndarray], chosen: str, baseline: str = "sac") -> list[str]:
+    """Markdown: the chosen variant against its matched control, per task (final returns: mean / IQM /
+    95% CI (seeds), Welch's test; ``baseline``, qbins's ``sac`` where a joined study holds it, beside
+    them) and aggregated (``mats``: the normalised matrices of the aggregate above): P(chosen >
+    control) and P(chosen > baseline) with rliable's 95% CIs."""
+    control, want = matched_control(chosen)
+    lines = ["", f"### Verdict: {chosen} against its matched control", ""]
+    if control is None:
+        shown = ", ".join(f"{k}={v}" for k, v in want.items()) or "no settings"
+        return [*lines, f"Not yet: the recipe grid has no matched control for {chosen} (sac with {shown})."]
+    others = [control] + ([baseline] if baseline != control and baseline in set(ours.label) else [])
+    rows = []
+    for task, g in ours.groupby("task"):
+        a, *bs = (g[g.label == lab].value.to_numpy() for lab in (chosen, *others))
+        if a.size and bs[0].size:
+            rows.append(
+                f"| {task} | {_cell(a)} | "
+                + " | ".join(f"{_cell(b)} | {_welch_cell(a, b)}" if b.size else "- | -" for b in bs)
+                + " |"
+            )
+    if not rows:
+        return [*lines, f"Not yet: no task has runs of both {chosen} and {control}."]
+    lines += [
+        "Final return: mean / IQM / 95% CI of the mean (seeds); Welch's t-test p and Cohen's d.",
+        "",
+        f"| task | {chosen} | {control} (matched) | Welch | " + "".join(f"{b} | Welch | " for b in others[1:]).rstrip(),
+        "|---|---|" + "---|---|" * len(others),
+        *rows,
+        "",
     ]
+    for other in others:
+        if chosen in mats and other in mats:
+            p, lo, hi = probability_of_improvement(mats[chosen], mats[other])
+            lines.append(f"P({chosen} > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable, the aggregate's tasks).")
+        else:
+            lines.append(f"P({chosen} > {other}): not yet (each needs 3 seeds on every task of the aggregate).")
+    return lines
 
 
 def aggregate_table(agg: pd.DataFrame) -> list[str]:
@@ -249,14 +324,23 @@ def mujoco_report(
     folder: str | Path = DEFAULT_DIR,
     figure: str | Path | None = None,
     markdown: str | Path | None = None,
+    also: tuple[str | Path, ...] = (),
 ) -> str:
     """Markdown: qbins's MuJoCo runs at ``step`` beside the published SAC, TD3 and SimbaV2 curves,
     normalised aggregates (rliable) where every task has runs, and the cost per step; ``figure``: where
     to write the performance profiles (PNG), linked relative to ``markdown`` (where the page will be
-    written; without it, by the figure's file name)."""
+    written; without it, by the figure's file name). ``also``: studies whose runs join the comparison
+    under their own labels (e.g. ``mujoco-100k`` for qbins's ``sac`` beside the recipe's verdict); a
+    label in two of them raises QbinsError."""
     published, prov = load_published(folder)
     meta = json.loads((Path(folder) / "mujoco-published.json").read_text())
     ours, left_out = _ours(Path(study_dir), step)
+    for other in also:
+        theirs, theirs_left = _ours(Path(other), step)
+        both = sorted(set(ours.label) & set(theirs.label))
+        if both:
+            raise QbinsError(f"--also {str(other)!r}: labels {both} are in two studies; each label must be in one")
+        ours, left_out = pd.concat([ours, theirs], ignore_index=True), left_out + theirs_left
     if ours.empty:
         raise QbinsError(
             f"no run of {str(study_dir)!r} reached step {step:,}: pass a --step its runs reached "

@@ -125,7 +125,24 @@ RECIPE_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "sac_ce_scaled_obs_gamma": ("sac_ce", dict(_RECIPE)),
     "sac_matched": ("sac", dict(reward_scale="auto", obs_norm=True, gamma="auto")),
     "ce_plus_recipe": ("ce_plus", dict(_RECIPE)),
+    # the other scaled candidates' matched controls (``matched_sets``), for the verdict of whichever
+    # the rule chooses; sac_ce's (support=auto) is plain sac, committed in the mujoco-100k study
+    "sac_matched_scaled": ("sac", dict(reward_scale="auto", init_alpha=1.0)),
+    "sac_matched_scaled_a": ("sac", dict(reward_scale="auto")),
+    "sac_matched_scaled_obs": ("sac", dict(reward_scale="auto", obs_norm=True)),
 }
+
+
+def matched_sets(sets: dict[str, Any]) -> dict[str, Any]:
+    """The settings of a categorical variant's matched MSE control (``sac`` over a scalar critic): every
+    non-critic ingredient as it is, the support's scaling as the same reward scale (``support=scaled``
+    -> ``reward_scale=auto``); a support in task units has no counterpart."""
+    out = {k: v for k, v in sets.items() if k != "support"}
+    if sets.get("support") == "scaled":
+        out["reward_scale"] = "auto"
+    return out
+
+
 # two updates per env step: the chosen variant beside its control at 2 (as compute allows)
 RECIPE_UPS2_VARIANTS = {
     f"{label}_ups2": (agent, {**sets, "updates_per_step": 2})
