@@ -290,3 +290,19 @@ def test_a_later_invocation_keeps_the_earlier_rows_of_the_index_exactly(tmp_path
         _write_index(tmp_path, {}, [], previous=_previous_index(tmp_path, []))
     [again] = _previous_index(tmp_path, [])
     assert again["eval_return_mean"] == value
+
+
+def test_every_recipe_variant_runs_at_two_updates_per_step_beside_its_own_settings():
+    """Whichever variant the screening chooses has itself and its matched control at 2 updates per
+    env step, each with exactly its own settings plus ``updates_per_step=2``."""
+    from qbins.study.grid import RECIPE_UPS2_VARIANTS, RECIPE_VARIANTS
+
+    assert list(RECIPE_UPS2_VARIANTS) == [f"{lab}_ups2" for lab in RECIPE_VARIANTS]
+    for lab, (agent, sets) in RECIPE_VARIANTS.items():
+        assert RECIPE_UPS2_VARIANTS[f"{lab}_ups2"] == (agent, {**sets, "updates_per_step": 2})
+    runs = expand(
+        study="recipe_ups2", preset="mujoco", envs=["Hopper-v4"], seeds=(1,),
+        labels=["sac_ce_scaled_obs_ups2", "sac_matched_scaled_obs_ups2"],
+    )  # fmt: skip
+    assert [dict(r.overrides)["updates_per_step"] for r in runs] == [2, 2]
+    assert [dict(r.overrides).get("reward_scale") for r in runs] == [None, "auto"]

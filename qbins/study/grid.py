@@ -143,11 +143,10 @@ def matched_sets(sets: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-# two updates per env step: the chosen variant beside its control at 2 (as compute allows)
+# two updates per env step: every variant at 2, so that whichever the rule chooses runs beside its
+# control at 2 (``--labels CHOSEN_ups2 CONTROL_ups2``; as compute allows)
 RECIPE_UPS2_VARIANTS = {
-    f"{label}_ups2": (agent, {**sets, "updates_per_step": 2})
-    for label, (agent, sets) in RECIPE_VARIANTS.items()
-    if label in ("sac_ce_scaled_obs_gamma", "sac_matched")
+    f"{label}_ups2": (agent, {**sets, "updates_per_step": 2}) for label, (agent, sets) in RECIPE_VARIANTS.items()
 }
 
 
