@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -400,29 +401,36 @@ def test_the_selection_reads_only_the_screenings_tasks_and_seeds():
     assert selection(_scores({("ce_plus", "Hopper"): [0.1, 0.2, 0.3]}), ladder) == ([], None)
 
 
-def test_each_scaled_candidate_has_its_matched_control_in_the_grid():
-    """The matched control keeps every non-critic ingredient and turns ``support=scaled`` into the same
-    reward scale; sac_ce's (support=auto) is plain sac."""
+@pytest.mark.parametrize("env", ["Hopper-v4", "Pendulum-v1"])
+def test_each_candidate_has_its_matched_control_in_the_grid(env):
+    """The matched control is sac with everything of the candidate but its categorical critic: resolved
+    on a task, the two configs agree on every key that is not the categorical critic's own, LayerNorm
+    (sac_ce's actor has it too) and the initial temperature included; the scaling becomes the same
+    reward scale. The first control screened, ``sac_matched``, lacks the LayerNorm and matches none."""
     from qbins.analysis.published import matched_control, recipe_candidates
+    from qbins.config import Config, resolve
+    from qbins.registry import CATEGORICAL_KEYS
     from qbins.study.grid import RECIPE_VARIANTS, matched_sets
 
     assert matched_sets(dict(support="scaled", obs_norm=True, gamma="auto", init_alpha=1.0)) == dict(
-        obs_norm=True, gamma="auto", init_alpha=1.0, reward_scale="auto"
+        layer_norm=True, obs_norm=True, gamma="auto", init_alpha=1.0, reward_scale="auto"
     )
-    assert matched_sets(dict(support="auto", obs_norm=True)) == dict(obs_norm=True)
-    assert matched_control("sac_ce_scaled_obs_gamma") == (
-        "sac_matched",
-        dict(obs_norm=True, gamma="auto", reward_scale="auto"),
-    )
-    assert matched_control("sac_ce_scaled_obs")[0] == "sac_matched_scaled_obs"
-    assert matched_control("sac_ce_scaled")[0] == "sac_matched_scaled"
-    assert matched_control("sac_ce_scaled_a")[0] == "sac_matched_scaled_a"
-    assert matched_control("sac_ce") == ("sac", {})
+    assert matched_sets(dict(support="auto", obs_norm=True)) == dict(layer_norm=True, obs_norm=True)
+    assert matched_sets({}, agent="sac_ce", control="sac_ce") == {}  # nothing to add to itself
+    full = dict(layer_norm=True, obs_norm=True, gamma="auto", reward_scale="auto")
+    assert matched_control("sac_ce_scaled_obs_gamma") == ("sac_ln_scaled_obs_gamma", full)
+    assert matched_control("sac_ce") == ("sac_ln", dict(layer_norm=True))
+    assert "sac_matched" not in {matched_control(lab)[0] for lab in recipe_candidates()}
+    # v_min: the support's lowest atom, which a scalar critic reads only as lower_bound=vmin (off in both)
+    keys = [f.name for f in fields(Config) if f.name not in CATEGORICAL_KEYS | {"agent", "reward_scale", "v_min"}]
     for lab in recipe_candidates():
         control, want = matched_control(lab)
-        assert control == "sac" or RECIPE_VARIANTS[control] == ("sac", want)
+        assert RECIPE_VARIANTS[control] == ("sac", want) and control == "sac_ln" + lab[len("sac_ce") :]
+        cat, ctl = resolve("sac_ce", env, RECIPE_VARIANTS[lab][1]), resolve("sac", env, want)
+        assert {k: getattr(ctl, k) for k in keys} == {k: getattr(cat, k) for k in keys}, lab
+        assert (ctl.reward_scale == "auto") == (cat.support == "scaled") and ctl.lower_bound == "none", lab
     variants = {"x": ("sac_ce", dict(support="scaled", gamma="auto")), "y": ("sac", dict(reward_scale="auto"))}
-    assert matched_control("x", variants) == (None, dict(gamma="auto", reward_scale="auto"))
+    assert matched_control("x", variants) == (None, dict(layer_norm=True, gamma="auto", reward_scale="auto"))
 
 
 def test_the_verdict_against_the_matched_control_and_sac_by_hand():
@@ -432,30 +440,28 @@ def test_the_verdict_against_the_matched_control_and_sac_by_hand():
 
     rng = np.random.default_rng(0)
     tasks = ("HalfCheetah", "Hopper", "Walker2d")
-    runs = (("sac_ce_scaled_obs_gamma", 3000.0, 5), ("sac_matched", 2000.0, 5), ("sac", 1000.0, 4))
+    cat, ctl = "sac_ce_scaled_obs_gamma", "sac_ln_scaled_obs_gamma"
+    runs = ((cat, 3000.0, 5), (ctl, 2000.0, 5), ("sac", 1000.0, 4), ("sac_matched", 9000.0, 5))
     raw = {(lab, t): list(rng.normal(loc, 100.0, n)) for lab, loc, n in runs for t in tasks}
     ours = _scores(raw)
-    mats = {
-        lab: np.stack([np.asarray(raw[(lab, t)]) / 3000 for t in tasks], axis=1)
-        for lab in ("sac_ce_scaled_obs_gamma", "sac_matched", "sac")
-    }
-    text = "\n".join(verdict_lines(ours, mats, "sac_ce_scaled_obs_gamma"))
-    assert "| task | sac_ce_scaled_obs_gamma | sac_matched (matched) | Welch | sac | Welch |" in text
-    a, b, c = (np.asarray(raw[(lab, "Hopper")]) for lab in ("sac_ce_scaled_obs_gamma", "sac_matched", "sac"))
+    mats = {lab: np.stack([np.asarray(raw[(lab, t)]) / 3000 for t in tasks], axis=1) for lab, _, _ in runs}
+    text = "\n".join(verdict_lines(ours, mats, cat))
+    assert f"| task | {cat} | {ctl} (matched) | Welch | sac | Welch |" in text and "sac_matched" not in text
+    a, b, c = (np.asarray(raw[(lab, "Hopper")]) for lab in (cat, ctl, "sac"))
     p_ab, p_ac = sps.ttest_ind(a, b, equal_var=False).pvalue, sps.ttest_ind(a, c, equal_var=False).pvalue
     d_ab = (a.mean() - b.mean()) / np.sqrt((a.var(ddof=1) + b.var(ddof=1)) / 2)
     row = next(line for line in text.splitlines() if line.startswith("| Hopper |"))
     assert f"| {a.mean():,.0f} / " in row and f"(5) | {b.mean():,.0f} / " in row and f"(4) | p = {p_ac:.3f}" in row
     assert f"p = {p_ab:.3f}, d = {d_ab:+.2f}" in row
-    for other in ("sac_matched", "sac"):
-        p, lo, hi = probability_of_improvement(mats["sac_ce_scaled_obs_gamma"], mats[other])
-        assert f"P(sac_ce_scaled_obs_gamma > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}" in text
+    for other in (ctl, "sac"):
+        p, lo, hi = probability_of_improvement(mats[cat], mats[other])
+        assert f"P({cat} > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}" in text
     # without sac's study joined: the control only; without the aggregate: P waits
-    text = "\n".join(verdict_lines(ours[ours.label != "sac"], {}, "sac_ce_scaled_obs_gamma"))
+    text = "\n".join(verdict_lines(ours[ours.label != "sac"], {}, cat))
     assert "| sac |" not in text and "Welch | sac" not in text
-    assert "P(sac_ce_scaled_obs_gamma > sac_matched): not yet" in text and "> sac)" not in text
-    assert verdict_lines(ours[ours.label != "sac_matched"], mats, "sac_ce_scaled_obs_gamma")[-1] == (
-        "Not yet: no task has runs of both sac_ce_scaled_obs_gamma and sac_matched."
+    assert f"P({cat} > {ctl}): not yet" in text and "> sac)" not in text
+    assert (
+        verdict_lines(ours[ours.label != ctl], mats, cat)[-1] == f"Not yet: no task has runs of both {cat} and {ctl}."
     )
 
 

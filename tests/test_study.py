@@ -124,7 +124,7 @@ def test_labels_pick_runs_of_a_study_and_keep_their_settings():
         for label in ("sac_ce_scaled_obs_gamma", "sac_matched")
         for seed in (1, 2)
     ]
-    assert set(two) <= set(whole) and len(whole) == 2 * 2 * 10  # 10 variants (7 screened, 3 controls)
+    assert set(two) <= set(whole) and len(whole) == 2 * 2 * 12  # 7 screened variants, 5 matched controls
     assert expand(preset="smoke", labels=["td3"]) == [s for s in expand(preset="smoke") if s.label == "td3"]
 
 

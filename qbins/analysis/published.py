@@ -245,14 +245,13 @@ def selection(scores: pd.DataFrame, candidates: dict[str, int] | None = None) ->
 
 def matched_control(chosen: str, variants: dict | None = None) -> tuple[str | None, dict]:
     """The label of ``chosen``'s matched control among the recipe variants (``sac`` with
-    ``matched_sets`` of its settings; plain ``sac`` where that is no setting at all), None where the
-    grid has none; and those settings."""
+    ``matched_sets`` of its settings), None where the grid has none; and those settings."""
     from qbins.study.grid import RECIPE_VARIANTS, matched_sets
 
     variants = RECIPE_VARIANTS if variants is None else variants
     want = matched_sets(variants[chosen][1])
     found = [lab for lab, (agent, sets) in variants.items() if agent == "sac" and dict(sets) == want]
-    return (found[0] if found else "sac" if not want else None), want
+    return (found[0] if found else None), want
 
 
 def _cell(v) -> str:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +11,7 @@ from qbins.agents import AGENTS, get_agent_spec
 from qbins.config import Config, resolve
 from qbins.envs import PAPER_TASKS, canonical_env_id, check_env_id
 from qbins.errors import QbinsError
+from qbins.registry import CATEGORICAL_KEYS
 
 ALL_AGENTS = ("ce", "kl", "sac", "td3", "ctd4")
 
@@ -125,22 +126,33 @@ RECIPE_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "sac_ce_scaled_obs_gamma": ("sac_ce", dict(_RECIPE)),
     "sac_matched": ("sac", dict(reward_scale="auto", obs_norm=True, gamma="auto")),
     "ce_plus_recipe": ("ce_plus", dict(_RECIPE)),
-    # the other scaled candidates' matched controls (``matched_sets``), for the verdict of whichever
-    # the rule chooses; sac_ce's (support=auto) is plain sac, committed in the mujoco-100k study
-    "sac_matched_scaled": ("sac", dict(reward_scale="auto", init_alpha=1.0)),
-    "sac_matched_scaled_a": ("sac", dict(reward_scale="auto")),
-    "sac_matched_scaled_obs": ("sac", dict(reward_scale="auto", obs_norm=True)),
 }
 
 
-def matched_sets(sets: dict[str, Any]) -> dict[str, Any]:
-    """The settings of a categorical variant's matched MSE control (``sac`` over a scalar critic): every
-    non-critic ingredient as it is, the support's scaling as the same reward scale (``support=scaled``
-    -> ``reward_scale=auto``); a support in task units has no counterpart."""
-    out = {k: v for k, v in sets.items() if k != "support"}
+def matched_sets(sets: dict[str, Any], agent: str = "sac_ce", control: str = "sac") -> dict[str, Any]:
+    """The settings that make ``control`` (a scalar MSE critic) the matched control of ``agent`` with
+    ``sets``: every setting of the variant that is not its categorical critic's own (the agent's
+    defaults included: ``sac_ce``'s LayerNorm normalises its actor's layers as well as its critic's)
+    and that ``control`` does not already have, the support's scaling as the same reward scale
+    (``support=scaled`` -> ``reward_scale=auto``; a support in task units has no counterpart)."""
+    base = {**{f.name: f.default for f in fields(Config)}, **get_agent_spec(control).defaults}
+    own = {k: v for k, v in get_agent_spec(agent).defaults.items() if k not in CATEGORICAL_KEYS and base.get(k) != v}
+    out = {**own, **{k: v for k, v in sets.items() if k not in CATEGORICAL_KEYS}}  # a variant's own settings as given
     if sets.get("support") == "scaled":
         out["reward_scale"] = "auto"
     return out
+
+
+# Each candidate's matched control, named after it (sac_ce_X -> sac_ln_X: SAC over a scalar critic, with
+# LayerNorm and X's other ingredients). ``sac_matched`` above is the control screened first: it lacks
+# the LayerNorm that sac_ce's actor and critic have, so it matches none of them (docs/mujoco.md).
+RECIPE_VARIANTS.update(
+    {
+        "sac_ln" + label[len("sac_ce") :]: ("sac", matched_sets(sets))
+        for label, (agent, sets) in list(RECIPE_VARIANTS.items())
+        if agent == "sac_ce"
+    }
+)
 
 
 # two updates per env step: every variant at 2, so that whichever the rule chooses runs beside its
