@@ -302,7 +302,7 @@ def test_every_recipe_variant_runs_at_two_updates_per_step_beside_its_own_settin
         assert RECIPE_UPS2_VARIANTS[f"{lab}_ups2"] == (agent, {**sets, "updates_per_step": 2})
     runs = expand(
         study="recipe_ups2", preset="mujoco", envs=["Hopper-v4"], seeds=(1,),
-        labels=["sac_ce_scaled_obs_ups2", "sac_matched_scaled_obs_ups2"],
+        labels=["sac_ce_scaled_obs_ups2", "sac_ln_scaled_obs_ups2"],
     )  # fmt: skip
     assert [dict(r.overrides)["updates_per_step"] for r in runs] == [2, 2]
     assert [dict(r.overrides).get("reward_scale") for r in runs] == [None, "auto"]
