@@ -125,8 +125,13 @@ def _ours(study_dir: Path, step: int | None = None) -> tuple[pd.DataFrame, list[
     return out, left
 
 
+def _ci_text(lo: float, hi: float) -> str:
+    """A 95% CI in return units, or "-" where there are too few seeds for one."""
+    return f"[{lo:,.0f}, {hi:,.0f}]" if np.isfinite(lo) else "-"
+
+
 def _fmt(row) -> str:
-    ci = f"[{row.ci_lo:,.0f}, {row.ci_hi:,.0f}]" if np.isfinite(row.ci_lo) else "-"
+    ci = _ci_text(row.ci_lo, row.ci_hi)
     return f"| {row.task} | {row.algorithm} | {row.step:,} | {row.mean:,.0f} | {row.iqm:,.0f} | {ci} | {row.seeds} |"
 
 
@@ -256,8 +261,7 @@ def matched_control(chosen: str, variants: dict | None = None) -> tuple[str | No
 
 def _cell(v) -> str:
     s = summary(v)
-    ci = f"[{s['ci_lo']:,.0f}, {s['ci_hi']:,.0f}]" if np.isfinite(s["ci_lo"]) else "-"
-    return f"{s['mean']:,.0f} / {s['iqm']:,.0f} / {ci} ({s['seeds']})"
+    return f"{s['mean']:,.0f} / {s['iqm']:,.0f} / {_ci_text(s['ci_lo'], s['ci_hi'])} ({s['seeds']})"
 
 
 def _welch_cell(a, b) -> str:
@@ -300,7 +304,8 @@ def verdict_lines(ours: pd.DataFrame, mats: dict[str, np.ndarray], chosen: str, 
             p, lo, hi = probability_of_improvement(mats[chosen], mats[other])
             lines.append(f"P({chosen} > {other}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable, the aggregate's tasks).")
         else:
-            lines.append(f"P({chosen} > {other}): not yet (each needs 3 seeds on every task of the aggregate).")
+            need = f"each needs {AGGREGATE_MIN_SEEDS} seeds on every task of the aggregate"
+            lines.append(f"P({chosen} > {other}): not yet ({need}).")
     return lines
 
 
