@@ -1,0 +1,70 @@
+"""Print the recipe screening's per-seed tables (docs/mujoco.md, "Screening status") as markdown.
+
+Reads a study's results.csv (default docs/studies/mujoco-recipe): for each task and label, the final
+10-episode test return, the Q MAE and the ms per learning step of seeds 1-3; a dash is a run not yet
+made. Usage: python scripts/recipe_tables.py [STUDY_DIR]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+SEEDS = (1, 2, 3)
+TASKS = ("Hopper-v4", "Walker2d-v4")
+LABELS = {
+    "sac_ce": "`sac_ce` (`support=auto`)",
+    "sac_ce_scaled": "`sac_ce_scaled` (initial temperature 1)",
+    "sac_ce_scaled_a": "`sac_ce_scaled_a` (initial temperature 0.01)",
+    "sac_ce_scaled_obs": "`sac_ce_scaled_obs`",
+    "sac_ce_scaled_obs_gamma": "`sac_ce_scaled_obs_gamma` (gamma 0.995)",
+    "sac_matched": "`sac_matched` (`sac` with reward scaling, `obs_norm`, gamma 0.995, initial "
+    "temperature 0.01; no LayerNorm)",
+    "ce_plus_recipe": "`ce_plus_recipe` (`ce_plus`, TD3's actor, with `support=scaled`, `obs_norm`, gamma 0.995)",
+}
+
+
+def _describe(label: str) -> str:
+    if label in LABELS:
+        return LABELS[label]
+    if label.startswith("sac_ln"):
+        return f"`{label}` (the matched MSE control of `sac_ce{label[len('sac_ln') :]}`)"
+    return f"`{label}`"
+
+
+def _cells(runs: pd.DataFrame, column: str, fmt: str) -> str:
+    by_seed = dict(zip(runs["seed"], runs[column], strict=True))
+    return " / ".join(format(by_seed[s], fmt) if s in by_seed else "-" for s in SEEDS)
+
+
+def tables(results: pd.DataFrame) -> str:
+    ok = results[(results["status"] == "ok") & results["seed"].isin(SEEDS)].copy()
+    ok["ms_per_learn_step"] = 1000.0 / ok["learn_steps_per_s"]
+    labels = [label for label in LABELS if label in set(ok["label"])]
+    labels += sorted(set(ok["label"]) - set(labels))
+    out = []
+    for task in TASKS:
+        out.append(
+            f"| variant ({task}) | final return, seed 1 / 2 / 3 | Q MAE, seed 1 / 2 / 3 "
+            "| ms per learning step, seed 1 / 2 / 3 |"
+        )
+        out.append("|---|---|---|---|")
+        for label in labels:
+            runs = ok[(ok["env"] == task) & (ok["label"] == label)]
+            if runs.empty:
+                continue
+            out.append(
+                f"| {_describe(label)} | {_cells(runs, 'eval_return_mean', ',.0f')} "
+                f"| {_cells(runs, 'q_mae', '.1f')} | {_cells(runs, 'ms_per_learn_step', '.1f')} |"
+            )
+        out.append("")
+    n = len(ok[ok["label"].isin(LABELS)])
+    out.append(f"({n} runs of the first-planned labels; {len(ok)} in all.)")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    study = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/studies/mujoco-recipe")
+    print(tables(pd.read_csv(study / "results.csv")))
