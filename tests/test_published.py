@@ -480,3 +480,25 @@ def test_compare_also_joins_another_study_and_refuses_a_label_in_both(tmp_path, 
         published.mujoco_report(one, also=(one,))
     assert main(["compare", str(one), "--also", str(tmp_path / "nowhere")]) != 0
     assert capsys.readouterr().err.strip().endswith(f"study directory {str(tmp_path / 'nowhere')!r} does not exist")
+
+
+def test_the_recipe_tables_script_prints_each_seed_in_its_column():
+    """scripts/recipe_tables.py (docs/mujoco.md's screening tables): seeds in order, a dash for a run
+    not made, failed runs and seeds past 3 left out, ms per learning step = 1000 / learn steps per s."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / "recipe_tables.py"
+    spec = importlib.util.spec_from_file_location("recipe_tables", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    rows = [  # env, label, seed, status, return, q_mae, learn steps per s
+        ("Hopper-v4", "sac_ce", 3, "ok", 853.4, 28.71, 32.0),
+        ("Hopper-v4", "sac_ce", 1, "ok", 1926.2, 33.64, 25.0),
+        ("Hopper-v4", "sac_ce", 2, "failed", 5.0, 1.0, 1.0),
+        ("Hopper-v4", "sac_ce", 4, "ok", 9999.0, 1.0, 1.0),
+        ("Walker2d-v4", "sac_ln_scaled_obs", 2, "ok", 300.0, 7.0, 50.0),
+    ]
+    cols = ["env", "label", "seed", "status", "eval_return_mean", "q_mae", "learn_steps_per_s"]
+    text = script.tables(pd.DataFrame(rows, columns=cols))
+    assert "| `sac_ce` (`support=auto`) | 1,926 / - / 853 | 33.6 / - / 28.7 | 40.0 / - / 31.2 |" in text
+    assert "| `sac_ln_scaled_obs` (the matched MSE control of `sac_ce_scaled_obs`) | - / 300 / - | - / 7.0 / - " in text
+    assert "9,999" not in text and text.count("`sac_ce` (") == 1  # no Walker2d row for sac_ce
+    assert "(2 runs of the first-planned labels; 3 in all.)" in text
