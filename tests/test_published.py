@@ -391,14 +391,57 @@ def test_the_selection_reads_only_the_screenings_tasks_and_seeds():
         ]
     )
     assert selection(later, ladder) == (lines, chosen)
-    # seed 3 missing on one task: the rule waits, naming who
+    # the leader's seed 3 missing on one task: the rule waits, naming who
     short = _scores(screen)
-    short = short[~((short.label == "sac_ce") & (short.task == "Walker2d") & (short.seed == 3))]
+    short = short[~((short.label == "sac_ce_scaled_a") & (short.task == "Walker2d") & (short.seed == 3))]
     lines, chosen = selection(short, ladder)
-    assert chosen is None and lines[-1] == "Not yet: waiting for seeds 1-3 on Hopper and Walker2d of sac_ce."
+    assert chosen is None and lines[-1] == "Not yet: waiting for seeds 1-3 on Hopper and Walker2d of sac_ce_scaled_a."
     # seeds 4-5 do not stand in for a missing seed 3
-    assert selection(pd.concat([short, _scores({("sac_ce", "Walker2d"): [0.4, 0.4]}, first_seed=4)]), ladder)[1] is None
+    more = _scores({("sac_ce_scaled_a", "Walker2d"): [0.6, 0.6]}, first_seed=4)
+    assert selection(pd.concat([short, more]), ladder)[1] is None
     assert selection(_scores({("ce_plus", "Hopper"): [0.1, 0.2, 0.3]}), ladder) == ([], None)
+
+
+def test_the_reachable_iqm_by_hand():
+    """Missing runs scoring without bound: trimmed away while they are no more than the 25% cut."""
+    from qbins.analysis.published import reachable_iqm
+
+    assert reachable_iqm(np.array([0.5, 0.1, 0.3, 0.2, 0.4])) == pytest.approx((0.2 + 0.3 + 0.4 + 0.5) / 4)
+    assert reachable_iqm(np.array([0.5, 0.1, 0.3, 0.2, 0.4, 0.9])) == pytest.approx((0.2 + 0.3 + 0.4 + 0.5) / 4)
+    assert reachable_iqm(np.array([0.5, 0.1, 0.3, 0.2])) == np.inf  # two missing: one sits in the middle
+
+
+def test_the_selection_is_made_early_only_when_no_missing_run_can_change_it():
+    """A candidate without all six screening runs stops the rule unless even unbounded scores for its
+    missing runs leave it at least the tie margin below the best complete candidate."""
+    from qbins.analysis.published import selection
+
+    ladder = {"sac_ce": 0, "sac_ce_scaled_a": 1, "sac_ce_scaled_obs": 2}
+    screen = {
+        ("sac_ce_scaled_obs", "Hopper"): [0.80, 0.90, 0.85],  # IQM 0.85: mean of 0.80, 0.85, 0.85, 0.90
+        ("sac_ce_scaled_obs", "Walker2d"): [0.75, 0.85, 0.95],
+        ("sac_ce", "Hopper"): [0.10, 0.20, 0.30],  # Walker2d seed 3 missing: reach 0.30
+        ("sac_ce", "Walker2d"): [0.40, 0.30],
+    }
+    lines, chosen = selection(_scores(screen), ladder)
+    assert chosen == "sac_ce_scaled_obs"
+    assert lines[-1] == (
+        "Decided before sac_ce finished the screening: the highest IQM each can reach, whatever its "
+        "missing runs score, is 0.300, at least 0.01 below 0.850."
+    )
+    assert "| sac_ce_scaled_obs | 2 | 0.850 | [" in "\n".join(lines) and "| sac_ce |" not in "\n".join(lines)
+    # within the tie margin, the cheaper one would win the tie: wait
+    near = {**screen, ("sac_ce", "Hopper"): [0.8401, 0.20, 0.8401], ("sac_ce", "Walker2d"): [0.8401, 0.8401]}
+    lines, chosen = selection(_scores(near), ladder)  # reach 0.8401, 0.0099 below 0.85
+    assert chosen is None and lines[-1].endswith("of sac_ce.")
+    # just past the margin decides; two runs missing can always win
+    exact = {**screen, ("sac_ce", "Hopper"): [0.8399, 0.20, 0.8399], ("sac_ce", "Walker2d"): [0.8399, 0.8399]}
+    assert selection(_scores(exact), ladder)[1] == "sac_ce_scaled_obs"
+    two = {**screen, ("sac_ce", "Walker2d"): [0.0]}
+    assert selection(_scores(two), ladder)[1] is None
+    # the leader waiting: never decided, whatever the others
+    lead = {**screen, ("sac_ce", "Walker2d"): [0.4, 0.3, 0.2], ("sac_ce_scaled_obs", "Walker2d"): [0.75, 0.85]}
+    assert selection(_scores(lead), ladder)[1] is None
 
 
 @pytest.mark.parametrize("env", ["Hopper-v4", "Pendulum-v1"])

@@ -217,7 +217,9 @@ def selection(scores: pd.DataFrame, candidates: dict[str, int] | None = None) ->
     lines and the chosen label. Only the screening's tasks and seeds count, so the verdict's further
     runs of the chosen variant never move the choice; a study without candidates gets ``([], None)``,
     and one where a candidate that ran lacks a screening seed on a screening task gets a "Not yet"
-    line naming it and ``None``."""
+    line naming it and ``None``, unless no scores of its missing runs can change the choice (its
+    highest reachable IQM, ``reachable_iqm``, at least the tie margin below the best complete
+    candidate's): the choice is then made and the line says so."""
     candidates = recipe_candidates() if candidates is None else candidates
     ran = {lab: n for lab, n in candidates.items() if lab in set(scores.label)}
     if not ran:
@@ -226,12 +228,24 @@ def selection(scores: pd.DataFrame, candidates: dict[str, int] | None = None) ->
     s = scores[scores.label.isin(ran) & scores.task.isin(SCREENING_TASKS) & scores.seed.isin(SCREENING_SEEDS)]
     have = s.groupby(["label", "task"]).seed.nunique()
     waiting = [lab for lab in ran if any(have.get((lab, t), 0) < len(SCREENING_SEEDS) for t in SCREENING_TASKS)]
-    if waiting:
-        where = f"seeds {SCREENING_SEEDS[0]}-{SCREENING_SEEDS[-1]} on {' and '.join(SCREENING_TASKS)}"
-        return [*lines, f"Not yet: waiting for {where} of {', '.join(waiting)}."], None
-    mats, _, _ = score_matrices(s)
+    complete = {lab: n for lab, n in ran.items() if lab not in waiting}
+    where = f"seeds {SCREENING_SEEDS[0]}-{SCREENING_SEEDS[-1]} on {' and '.join(SCREENING_TASKS)}"
+    not_yet = ([*lines, f"Not yet: waiting for {where} of {', '.join(waiting)}."], None)
+    if not complete:
+        return not_yet
+    mats, _, _ = score_matrices(s[s.label.isin(complete)])
     rows = aggregates(mats).set_index("algorithm")
-    chosen = select_variant({lab: float(rows.loc[lab, "iqm"]) for lab in ran}, ran)
+    iqm = {lab: float(rows.loc[lab, "iqm"]) for lab in complete}
+    reach = {lab: reachable_iqm(s.value[s.label == lab].to_numpy()) for lab in waiting}
+    if any(max(iqm.values()) - r < SELECTION_TIE for r in reach.values()):
+        return not_yet  # a missing run could still make this candidate the best or tie it
+    chosen = select_variant(iqm, complete)
+    early = [
+        "",
+        f"Decided before {', '.join(waiting)} finished the screening: the highest IQM each can reach, whatever "
+        f"its missing runs score, is {', '.join(f'{reach[lab]:.3f}' for lab in waiting)}, at least "
+        f"{SELECTION_TIE} below {max(iqm.values()):.3f}.",
+    ]
     return [
         *lines,
         f"Over {' and '.join(SCREENING_TASKS)}, seeds {', '.join(map(str, SCREENING_SEEDS))} (normalised as above):",
@@ -241,11 +255,21 @@ def selection(scores: pd.DataFrame, candidates: dict[str, int] | None = None) ->
         *(
             f"| {lab} | {n} | {rows.loc[lab, 'iqm']:.3f} | [{rows.loc[lab, 'iqm_lo']:.3f}, "
             f"{rows.loc[lab, 'iqm_hi']:.3f}] |"
-            for lab, n in ran.items()
+            for lab, n in complete.items()
         ),
         "",
         f"Chosen: {chosen} (the highest IQM; IQMs within {SELECTION_TIE} of it tie, won by fewer ingredients).",
+        *(early if waiting else []),
     ], chosen
+
+
+def reachable_iqm(present: np.ndarray, runs: int = len(SCREENING_TASKS) * len(SCREENING_SEEDS)) -> float:
+    """The highest IQM (rliable's: the 25% trimmed mean of all runs' scores) that a candidate with
+    the normalised scores ``present`` can reach once it has ``runs`` runs: its missing runs scoring
+    without bound, so infinite where a missing run would sit in the untrimmed middle."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.concatenate([present, np.full(runs - len(present), np.inf)]), 0.25))
 
 
 def matched_control(chosen: str, variants: dict | None = None) -> tuple[str | None, dict]:
