@@ -1,7 +1,7 @@
 """Print the recipe screening's per-seed tables (docs/mujoco.md, "Screening status") as markdown.
 
 Reads a study's results.csv (default docs/studies/mujoco-recipe): for each task and label, the final
-10-episode test return, the Q MAE and the ms per learning step of seeds 1-3; a dash is a run not yet
+10-episode test return, the Q MAE and the ms per learning step of the screening's seeds (1-3); a dash is a run not yet
 made. Usage: python scripts/recipe_tables.py [STUDY_DIR]
 """
 
@@ -12,8 +12,10 @@ from pathlib import Path
 
 import pandas as pd
 
-SEEDS = (1, 2, 3)
-TASKS = ("Hopper-v4", "Walker2d-v4")
+from qbins.analysis.published import SCREENING_SEEDS as SEEDS
+from qbins.analysis.published import SCREENING_TASKS
+
+TASKS = tuple(f"{task}-v4" for task in SCREENING_TASKS)
 LABELS = {
     "sac_ce": "`sac_ce` (`support=auto`)",
     "sac_ce_scaled": "`sac_ce_scaled` (initial temperature 1)",

@@ -236,16 +236,21 @@ def selection(scores: pd.DataFrame, candidates: dict[str, int] | None = None) ->
     mats, _, _ = score_matrices(s[s.label.isin(complete)])
     rows = aggregates(mats).set_index("algorithm")
     iqm = {lab: float(rows.loc[lab, "iqm"]) for lab in complete}
+    best = max(iqm.values())
     reach = {lab: reachable_iqm(s.value[s.label == lab].to_numpy()) for lab in waiting}
-    if any(max(iqm.values()) - r < SELECTION_TIE for r in reach.values()):
+    if any(best - r < SELECTION_TIE for r in reach.values()):
         return not_yet  # a missing run could still make this candidate the best or tie it
     chosen = select_variant(iqm, complete)
-    early = [
-        "",
-        f"Decided before {', '.join(waiting)} finished the screening: the highest IQM each can reach, whatever "
-        f"its missing runs score, is {', '.join(f'{reach[lab]:.3f}' for lab in waiting)}, at least "
-        f"{SELECTION_TIE} below {max(iqm.values()):.3f}.",
-    ]
+    early = (
+        [
+            "",
+            f"Decided before {', '.join(waiting)} finished the screening: the highest IQM each can reach, "
+            f"whatever its missing runs score, is {', '.join(f'{reach[lab]:.3f}' for lab in waiting)}, at "
+            f"least {SELECTION_TIE} below {best:.3f}.",
+        ]
+        if waiting
+        else []
+    )
     return [
         *lines,
         f"Over {' and '.join(SCREENING_TASKS)}, seeds {', '.join(map(str, SCREENING_SEEDS))} (normalised as above):",
@@ -259,7 +264,7 @@ def selection(scores: pd.DataFrame, candidates: dict[str, int] | None = None) ->
         ),
         "",
         f"Chosen: {chosen} (the highest IQM; IQMs within {SELECTION_TIE} of it tie, won by fewer ingredients).",
-        *(early if waiting else []),
+        *early,
     ], chosen
 
 
@@ -267,9 +272,7 @@ def reachable_iqm(present: np.ndarray, runs: int = len(SCREENING_TASKS) * len(SC
     """The highest IQM (rliable's: the 25% trimmed mean of all runs' scores) that a candidate with
     the normalised scores ``present`` can reach once it has ``runs`` runs: its missing runs scoring
     without bound, so infinite where a missing run would sit in the untrimmed middle."""
-    from scipy.stats import trim_mean
-
-    return float(trim_mean(np.concatenate([present, np.full(runs - len(present), np.inf)]), 0.25))
+    return stats.iqm(np.concatenate([present, np.full(runs - len(present), np.inf)]))
 
 
 def matched_control(chosen: str, variants: dict | None = None) -> tuple[str | None, dict]:
