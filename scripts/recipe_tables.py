@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from qbins.analysis.published import SCREENING_SEEDS as SEEDS
-from qbins.analysis.published import SCREENING_TASKS
+from qbins.analysis.recipe import SCREENING_SEEDS as SEEDS
+from qbins.analysis.recipe import SCREENING_TASKS
 
 TASKS = tuple(f"{task}-v4" for task in SCREENING_TASKS)
 LABELS = {

@@ -336,7 +336,7 @@ def test_compare_works_from_a_wheel(tmp_path):
 def test_the_screening_selection_rule_by_hand():
     """docs/mujoco.md's rule: the highest IQM wins, a variant less than 0.01 below it ties, and the
     tied variant with fewer ingredients wins (the earlier one where counts are equal)."""
-    from qbins.analysis.published import recipe_candidates, select_variant
+    from qbins.analysis.recipe import recipe_candidates, select_variant
 
     ladder = {"a": 0, "b": 1, "c": 2}
     assert select_variant({"a": 0.5, "b": 0.6, "c": 0.595}, ladder) == "b"  # c ties with b, b is cheaper
@@ -367,7 +367,7 @@ def _scores(cells: dict[tuple[str, str], list[float]], first_seed: int = 1) -> p
 def test_the_selection_reads_only_the_screenings_tasks_and_seeds():
     """The rule is fixed on seeds 1-3 of Hopper and Walker2d: the verdict's later runs of the chosen
     variant (seeds 4-10, HalfCheetah) and the controls must not move it."""
-    from qbins.analysis.published import selection
+    from qbins.analysis.recipe import selection
 
     ladder = {"sac_ce": 0, "sac_ce_scaled_a": 1}
     screen = {
@@ -404,7 +404,7 @@ def test_the_selection_reads_only_the_screenings_tasks_and_seeds():
 
 def test_the_reachable_iqm_by_hand():
     """Missing runs scoring without bound: trimmed away while they are no more than the 25% cut."""
-    from qbins.analysis.published import reachable_iqm
+    from qbins.analysis.recipe import reachable_iqm
 
     assert reachable_iqm(np.array([0.5, 0.1, 0.3, 0.2, 0.4])) == pytest.approx((0.2 + 0.3 + 0.4 + 0.5) / 4)
     assert reachable_iqm(np.array([0.5, 0.1, 0.3, 0.2, 0.4, 0.9])) == pytest.approx((0.2 + 0.3 + 0.4 + 0.5) / 4)
@@ -414,7 +414,7 @@ def test_the_reachable_iqm_by_hand():
 def test_the_selection_is_made_early_only_when_no_missing_run_can_change_it():
     """A candidate without all six screening runs stops the rule unless even unbounded scores for its
     missing runs leave it at least the tie margin below the best complete candidate."""
-    from qbins.analysis.published import selection
+    from qbins.analysis.recipe import selection
 
     ladder = {"sac_ce": 0, "sac_ce_scaled_a": 1, "sac_ce_scaled_obs": 2}
     screen = {
@@ -450,7 +450,7 @@ def test_each_candidate_has_its_matched_control_in_the_grid(env):
     on a task, the two configs agree on every key that is not the categorical critic's own, LayerNorm
     (sac_ce's actor has it too) and the initial temperature included; the scaling becomes the same
     reward scale. The first control screened, ``sac_matched``, lacks the LayerNorm and matches none."""
-    from qbins.analysis.published import matched_control, recipe_candidates
+    from qbins.analysis.recipe import matched_control, recipe_candidates
     from qbins.config import Config, resolve
     from qbins.registry import CATEGORICAL_KEYS
     from qbins.study.grid import RECIPE_VARIANTS, matched_sets
@@ -479,7 +479,8 @@ def test_each_candidate_has_its_matched_control_in_the_grid(env):
 def test_the_verdict_against_the_matched_control_and_sac_by_hand():
     from scipy import stats as sps
 
-    from qbins.analysis.published import probability_of_improvement, verdict_lines
+    from qbins.analysis.published import probability_of_improvement
+    from qbins.analysis.recipe import verdict_lines
 
     rng = np.random.default_rng(0)
     tasks = ("HalfCheetah", "Hopper", "Walker2d")

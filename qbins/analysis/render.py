@@ -34,6 +34,11 @@ def _cell(v: Any) -> str:
     return _fmt(v).replace("|", "\\|").replace("\n", " ")
 
 
+def ci_text(lo: float, hi: float) -> str:
+    """A 95% CI in return units, or "-" where there are too few seeds for one."""
+    return f"[{lo:,.0f}, {hi:,.0f}]" if np.isfinite(lo) else "-"
+
+
 def figure_link(figure: str | Path, markdown: str | Path | None) -> str:
     """How a Markdown page written to ``markdown`` links the image ``figure``: relative to the page's
     folder (so it resolves wherever the page is read); by the file name alone when there is no page."""
