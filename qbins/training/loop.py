@@ -175,6 +175,32 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
     for m in members:
         m.callbacks = callbacks
     first, cfg = members[0], cfgs[0]
+    cost_key, compiled, compile_reason = _choose_compile(members, cfg)
+    population = _set_up_update(members, compiled)
+    _say_compile(cfg, first, compiled, compile_reason, progress)
+    seeds = ",".join(str(c.seed) for c in cfgs)
+    label = f"{cfg.agent}/{cfg.env}/seed{seeds}" if len(cfgs) == 1 else f"{cfg.agent}/{cfg.env}/seeds {seeds}"
+    compile_s = (lambda: population.compile_time_s) if population is not None else (lambda: compile_time(first.agent))
+    bound = max(m.bound for m in members)
+    bar = Progress(bound, label, progress, initial=first.state.step, warmup=cfg.warmup_steps, compile_s=compile_s)
+    clock = Clock(first.state, compile_s)
+    for m in members:
+        _start_episode(m, clock)
+    extra = dict(compiled=compiled, compile_reason=compile_reason, population_size=len(members))
+    with Signals() as signals:
+        _loop(members, population, clock, extra, threads, bar, signals)
+    bar.close()
+    if isinstance(first.result, dict):  # what this setup's steps cost, for later runs' compile=auto
+        learn_steps = first.state.step - min(cfg.warmup_steps, first.state.step)
+        compile_costs.record(cost_key, first.result, learn_steps)
+    return [_hand_back(m, population) for m in members]
+
+
+def _choose_compile(members: list[Member], cfg: Config) -> tuple[tuple, bool, str]:
+    """Whether the update is compiled, and why: a resumed run keeps what it decided when it started;
+    a new one decides from ``cfg.compile`` and, for ``auto``, the known costs of this setup (under
+    the returned cost key). Every member gets the decision and its saved precision."""
+    first = members[0]
     cost_key = compile_costs.cost_key(
         cfg, first.agent.obs_dim, first.agent.act_dim, torch.get_num_threads(), len(members)
     )
@@ -189,17 +215,28 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
         m.state.compiled, m.state.compile_reason = compiled, compile_reason
         if m.state.precision is not None:
             m.agent.precision = m.state.precision
-    population = None
+    return cost_key, compiled, compile_reason
+
+
+def _set_up_update(members: list[Member], compiled: bool):
+    """One seed: its agent's own (compiled or eager) update on the global RNG stream, and None.
+    Several: a ``PopulationUpdate`` over their stacked networks, which it returns."""
     if len(members) == 1:
+        first = members[0]
         first.rng = None  # the global stream is its own
         if compiled and getattr(first.agent, "compiled", None) is None:
             first.agent.enable_compile()
-    else:
-        from qbins.agents.compiled import PopulationUpdate
+        return None
+    from qbins.agents.compiled import PopulationUpdate
 
-        for m in members:
-            m.agent.compiled = None
-        population = PopulationUpdate([m.agent for m in members], compile=compiled)
+    for m in members:
+        m.agent.compiled = None
+    return PopulationUpdate([m.agent for m in members], compile=compiled)
+
+
+def _say_compile(cfg: Config, first: Member, compiled: bool, compile_reason: str, progress) -> None:
+    """Under ``compile=auto``, one line on stderr where the update runs eager, and one where an
+    extended run keeps the decision made for its earlier budget."""
     if progress is not False and cfg.compile == "auto" and not compiled:
         print(f"qbins: eager update: {compile_reason}", file=sys.stderr, flush=True)
     if first.state.extended_from and cfg.compile == "auto" and progress is not False:
@@ -211,41 +248,33 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
             file=sys.stderr,
             flush=True,
         )
-    seeds = ",".join(str(c.seed) for c in cfgs)
-    label = f"{cfg.agent}/{cfg.env}/seed{seeds}" if len(cfgs) == 1 else f"{cfg.agent}/{cfg.env}/seeds {seeds}"
-    compile_s = (lambda: population.compile_time_s) if population is not None else (lambda: compile_time(first.agent))
-    bound = max(m.bound for m in members)
-    bar = Progress(bound, label, progress, initial=first.state.step, warmup=cfg.warmup_steps, compile_s=compile_s)
-    clock = Clock(first.state, compile_s)
-    for m in members:
-        m.ep = Episode(clock.now())
-        if m.saved_episode is not None:
-            e = m.saved_episode
-            m.ep.start_s, m.ep.ret, m.ep.length, m.ep.sums = e["start_s"], e["ret"], e["length"], dict(e["sums"])
-            m.ep.counts.update(e["counts"])
-        _guard(m, lambda m=m: check_finite_step(m.state.step, m.state.episode + 1, m.obs, 0.0))
-    extra = dict(compiled=compiled, compile_reason=compile_reason, population_size=len(members))
-    with Signals() as signals:
-        _loop(members, population, clock, extra, threads, bar, signals)
-    bar.close()
-    if isinstance(first.result, dict):  # what this setup's steps cost, for later runs' compile=auto
-        learn_steps = first.state.step - min(cfg.warmup_steps, first.state.step)
-        compile_costs.record(cost_key, first.result, learn_steps)
-    results = []
-    for m in members:
-        if population is not None:  # give the agent its own tensors again, as it was when it finished
-            for t in [*m.agent.parameters(), *m.agent.buffers()]:
-                t.data = t.data.clone()
-            if m.final is not None:
-                load_into(m.agent, m.final)
-        results.append((m.result, m.agent))
-    return results
+
+
+def _start_episode(m: Member, clock: Clock) -> None:
+    """The member's episode bookkeeping from now, or from the mid-episode state it was saved in."""
+    m.ep = Episode(clock.now())
+    if m.saved_episode is not None:
+        e = m.saved_episode
+        m.ep.start_s, m.ep.ret, m.ep.length, m.ep.sums = e["start_s"], e["ret"], e["length"], dict(e["sums"])
+        m.ep.counts.update(e["counts"])
+    _guard(m, lambda: check_finite_step(m.state.step, m.state.episode + 1, m.obs, 0.0))
+
+
+def _hand_back(m: Member, population) -> tuple[Any, Any]:
+    """(result, agent) of a finished member; out of a population, the agent gets its own tensors
+    again, as they were when it finished."""
+    if population is not None:
+        for t in [*m.agent.parameters(), *m.agent.buffers()]:
+            t.data = t.data.clone()
+        if m.final is not None:
+            load_into(m.agent, m.final)
+    return m.result, m.agent
 
 
 def _loop(members: list[Member], population, clock: Clock, extra, threads: ThreadShare, bar, signals) -> None:
-    # ``threads`` was decided when the run started and is kept for its life (and its resume): a count
-    # that followed the other trainers would change the matmuls' rounding, and so the run's numbers
     """Step every unfinished seed in lockstep until all are done (or a signal stops them)."""
+    # ``threads`` was decided when the run started and is kept for its life (and its resume): a count
+    # that followed the other trainers would change the matmuls' rounding, and so the run's numbers.
     first = members[0]
     while True:
         if signals.signum is not None:
