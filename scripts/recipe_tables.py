@@ -2,7 +2,9 @@
 
 Reads a study's results.csv (default docs/studies/mujoco-recipe): for each task and label, the final
 10-episode test return, the Q MAE and the ms per learning step of the screening's seeds (1-3); a dash is a run not yet
-made. Usage: python scripts/recipe_tables.py [STUDY_DIR]
+made. With --verdict CHOSEN CONTROL: the verdict's per-seed final returns of the two labels on
+HalfCheetah-v4, Hopper-v4 and Walker2d-v4, seeds 1-10, instead.
+Usage: python scripts/recipe_tables.py [STUDY_DIR] [--verdict CHOSEN CONTROL]
 """
 
 from __future__ import annotations
@@ -36,9 +38,25 @@ def _describe(label: str) -> str:
     return f"`{label}`"
 
 
-def _cells(runs: pd.DataFrame, column: str, fmt: str) -> str:
+def _cells(runs: pd.DataFrame, column: str, fmt: str, seeds=SEEDS) -> str:
     by_seed = dict(zip(runs["seed"], runs[column], strict=True))
-    return " / ".join(format(by_seed[s], fmt) if s in by_seed else "-" for s in SEEDS)
+    return " / ".join(format(by_seed[s], fmt) if s in by_seed else "-" for s in seeds)
+
+
+VERDICT_TASKS = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4")
+VERDICT_SEEDS = tuple(range(1, 11))
+
+
+def verdict_table(results: pd.DataFrame, chosen: str, control: str) -> str:
+    """The verdict's final returns per task and seed (1-10, a dash for a run not yet made): the
+    chosen variant and its matched control, one row each per task."""
+    ok = results[(results["status"] == "ok") & results["seed"].isin(VERDICT_SEEDS)]
+    out = ["| task | label | final return, seed " + " / ".join(map(str, VERDICT_SEEDS)) + " |", "|---|---|---|"]
+    for task in VERDICT_TASKS:
+        for label in (chosen, control):
+            runs = ok[(ok["env"] == task) & (ok["label"] == label)]
+            out.append(f"| {task} | `{label}` | {_cells(runs, 'eval_return_mean', ',.0f', VERDICT_SEEDS)} |")
+    return "\n".join(out)
 
 
 def tables(results: pd.DataFrame) -> str:
@@ -68,5 +86,13 @@ def tables(results: pd.DataFrame) -> str:
 
 
 if __name__ == "__main__":
-    study = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/studies/mujoco-recipe")
-    print(tables(pd.read_csv(study / "results.csv")))
+    args = sys.argv[1:]
+    verdict = None
+    if "--verdict" in args:
+        i = args.index("--verdict")
+        verdict, args = args[i + 1 : i + 3], args[:i] + args[i + 3 :]
+        if len(verdict) != 2:
+            sys.exit("--verdict needs two labels: CHOSEN CONTROL")
+    study = Path(args[0] if args else "docs/studies/mujoco-recipe")
+    results = pd.read_csv(study / "results.csv")
+    print(verdict_table(results, *verdict) if verdict else tables(results))

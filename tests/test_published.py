@@ -546,3 +546,27 @@ def test_the_recipe_tables_script_prints_each_seed_in_its_column():
     assert "| `sac_ln_scaled_obs` (the matched MSE control of `sac_ce_scaled_obs`) | - / 300 / - | - / 7.0 / - " in text
     assert "9,999" not in text and text.count("`sac_ce` (") == 1  # no Walker2d row for sac_ce
     assert "(2 runs of the first-planned labels; 3 in all.)" in text
+
+
+def test_the_recipe_tables_script_prints_the_verdict_seeds_in_their_columns():
+    """scripts/recipe_tables.py --verdict: seeds 1-10 in order per task and label, a dash for a run
+    not made, failed runs and other labels left out."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / "recipe_tables.py"
+    spec = importlib.util.spec_from_file_location("recipe_tables", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    rows = [  # env, label, seed, status, return
+        ("HalfCheetah-v4", "a", 10, "ok", 7001.4),
+        ("HalfCheetah-v4", "a", 2, "ok", 6373.3),
+        ("HalfCheetah-v4", "a", 3, "failed", 5.0),
+        ("HalfCheetah-v4", "b", 1, "ok", 6595.0),
+        ("Hopper-v4", "c", 1, "ok", 1.0),
+    ]
+    results = pd.DataFrame(rows, columns=["env", "label", "seed", "status", "eval_return_mean"])
+    text = script.verdict_table(results, "a", "b")
+    lines = text.splitlines()
+    assert lines[0] == "| task | label | final return, seed 1 / 2 / 3 / 4 / 5 / 6 / 7 / 8 / 9 / 10 |"
+    assert "| HalfCheetah-v4 | `a` | - / 6,373 / - / - / - / - / - / - / - / 7,001 |" in lines
+    assert "| HalfCheetah-v4 | `b` | 6,595 / - / - / - / - / - / - / - / - / - |" in lines
+    assert "| Walker2d-v4 | `b` | " + " / ".join(["-"] * 10) + " |" in lines
+    assert len(lines) == 2 + 6 and "`c`" not in text
