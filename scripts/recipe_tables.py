@@ -9,7 +9,7 @@ Usage: python scripts/recipe_tables.py [STUDY_DIR] [--verdict CHOSEN CONTROL]
 
 from __future__ import annotations
 
-import sys
+import argparse
 from pathlib import Path
 
 import pandas as pd
@@ -86,13 +86,9 @@ def tables(results: pd.DataFrame) -> str:
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    verdict = None
-    if "--verdict" in args:
-        i = args.index("--verdict")
-        verdict, args = args[i + 1 : i + 3], args[:i] + args[i + 3 :]
-        if len(verdict) != 2:
-            sys.exit("--verdict needs two labels: CHOSEN CONTROL")
-    study = Path(args[0] if args else "docs/studies/mujoco-recipe")
-    results = pd.read_csv(study / "results.csv")
-    print(verdict_table(results, *verdict) if verdict else tables(results))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("study", nargs="?", default="docs/studies/mujoco-recipe", type=Path)
+    parser.add_argument("--verdict", nargs=2, metavar=("CHOSEN", "CONTROL"), help="the verdict's table instead")
+    args = parser.parse_args()
+    results = pd.read_csv(args.study / "results.csv")
+    print(verdict_table(results, *args.verdict) if args.verdict else tables(results))

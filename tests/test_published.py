@@ -274,13 +274,19 @@ def test_the_performance_profile_legend_names_each_agents_line():
     plt.close(fig)
 
 
+def _script(name: str):
+    """scripts/NAME.py as a module (the scripts are not part of the package)."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
+
+
 def test_the_sb3_reference_trains_and_tests_as_the_mujoco_study_does():
     """scripts/sb3_reference.py's settings are the `mujoco` study's sac run's (its preset, 10 evaluation
     episodes, a 10-episode test), so the outside SAC is scored like qbins's `sac`."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / "sb3_reference.py"
-    spec = importlib.util.spec_from_file_location("sb3_reference", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _script("sb3_reference")
     s = script.settings("HalfCheetah-v4", 100_000, 10_000)
     (run,) = expand(preset="mujoco", envs=["HalfCheetah-v4"], agents=["sac"], seeds=[1])
     cfg = run.config()
@@ -529,10 +535,7 @@ def test_compare_also_joins_another_study_and_refuses_a_label_in_both(tmp_path, 
 def test_the_recipe_tables_script_prints_each_seed_in_its_column():
     """scripts/recipe_tables.py (docs/mujoco.md's screening tables): seeds in order, a dash for a run
     not made, failed runs and seeds past 3 left out, ms per learning step = 1000 / learn steps per s."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / "recipe_tables.py"
-    spec = importlib.util.spec_from_file_location("recipe_tables", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _script("recipe_tables")
     rows = [  # env, label, seed, status, return, q_mae, learn steps per s
         ("Hopper-v4", "sac_ce", 3, "ok", 853.4, 28.71, 32.0),
         ("Hopper-v4", "sac_ce", 1, "ok", 1926.2, 33.64, 25.0),
@@ -551,10 +554,7 @@ def test_the_recipe_tables_script_prints_each_seed_in_its_column():
 def test_the_recipe_tables_script_prints_the_verdict_seeds_in_their_columns():
     """scripts/recipe_tables.py --verdict: seeds 1-10 in order per task and label, a dash for a run
     not made, failed runs and other labels left out."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / "recipe_tables.py"
-    spec = importlib.util.spec_from_file_location("recipe_tables", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _script("recipe_tables")
     rows = [  # env, label, seed, status, return
         ("HalfCheetah-v4", "a", 10, "ok", 7001.4),
         ("HalfCheetah-v4", "a", 2, "ok", 6373.3),

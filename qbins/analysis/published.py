@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from qbins.analysis import stats
@@ -76,10 +75,10 @@ def at_step(table: pd.DataFrame, step: int) -> pd.DataFrame:
 
 
 def summary(values) -> dict[str, float]:
-    """Mean, IQM, the bootstrap 95% CI of the mean (from 3 seeds), and the number of seeds."""
-    v = np.asarray(values, float)
-    lo, hi = stats.bootstrap_ci(v) if v.size >= stats.MIN_SEEDS_FOR_CI else (float("nan"), float("nan"))
-    return {"mean": float(v.mean()), "iqm": float(stats.iqm(v)), "ci_lo": lo, "ci_hi": hi, "seeds": int(v.size)}
+    """Mean, IQM, the bootstrap 95% CI of the mean (from 3 seeds), and the number of seeds:
+    ``stats.describe`` under the table's column names."""
+    d = stats.describe(values)
+    return {"mean": d["mean"], "iqm": d["iqm"], "ci_lo": d["ci_low"], "ci_hi": d["ci_high"], "seeds": d["n"]}
 
 
 def side_by_side(ours: pd.DataFrame, published: pd.DataFrame, step: int) -> pd.DataFrame:
