@@ -3,8 +3,10 @@
 Reads a study's results.csv (default docs/studies/mujoco-recipe): for each task and label, the final
 10-episode test return, the Q MAE and the ms per learning step of the screening's seeds (1-3); a dash is a run not yet
 made. With --verdict CHOSEN CONTROL: the verdict's per-seed final returns of the two labels on
-HalfCheetah-v4, Hopper-v4 and Walker2d-v4, seeds 1-10, instead.
-Usage: python scripts/recipe_tables.py [STUDY_DIR] [--verdict CHOSEN CONTROL]
+HalfCheetah-v4, Hopper-v4 and Walker2d-v4, seeds 1-10, instead. With --paper LABEL AGAINST_DIR: the
+recipe's LABEL run on the paper's tasks (the study at STUDY_DIR) beside the agents of AGAINST_DIR (the
+paper-preset study) on the same seeds, per task and aggregated with rliable, instead.
+Usage: python scripts/recipe_tables.py [STUDY_DIR] [--verdict CHOSEN CONTROL | --paper LABEL AGAINST_DIR]
 """
 
 from __future__ import annotations
@@ -85,10 +87,76 @@ def tables(results: pd.DataFrame) -> str:
     return "\n".join(out)
 
 
+PAPER_AGENTS = ("ce_plus", "sac", "td3", "ctd4", "ce")  # the paper-preset study's agents shown beside LABEL
+
+
+def paper_lines(study, against, label: str, agents=PAPER_AGENTS) -> str:
+    """Markdown: ``label``'s final returns on each task of ``study`` (a ``qbins.analysis.load.Study``)
+    beside ``agents`` of the study ``against`` on the same seeds (mean / IQM / 95% CI of the mean
+    (seeds), Welch's test against ``label``), then rliable's IQM and optimality gap and P(label > agent)
+    over the tasks where some agent beats random play (``paper_task_scores``' normalisation)."""
+    from dataclasses import replace
+
+    from qbins.analysis import aggregate
+    from qbins.analysis.recipe import _cell, _welch_cell
+
+    ours = study.runs[study.runs.label == label]
+    seeds, tasks = set(ours.seed), list(dict.fromkeys(ours.env))
+    keep = against.runs.label.isin(agents) & against.runs.seed.isin(seeds) & against.runs.env.isin(tasks)
+    theirs = against.runs[keep]
+    shown = [a for a in agents if a in set(theirs.label) and a != label]
+    out = [
+        f"Final return: mean / IQM / 95% CI of the mean (seeds {min(seeds)}-{max(seeds)} at most); Welch's "
+        f"t-test against {label} (p, Cohen's d of {label} minus the agent).",
+        "",
+        "| task | agent | final return | Welch |",
+        "|---|---|---|---|",
+    ]
+    for task in tasks:
+        a = ours[ours.env == task].eval_return_mean.to_numpy()
+        out.append(f"| {task} | `{label}` | {_cell(a)} | |")
+        for agent in shown:
+            b = theirs[(theirs.env == task) & (theirs.label == agent)].eval_return_mean.to_numpy()
+            if b.size:
+                out.append(f"| {task} | `{agent}` | {_cell(b)} | {_welch_cell(a, b)} |")
+    joined = replace(
+        against,
+        runs=pd.concat([ours, theirs], ignore_index=True),
+        configs=pd.concat([study.configs, against.configs], ignore_index=True),
+        metrics=pd.concat([study.metrics, against.metrics], ignore_index=True),
+    )
+    scores, rule = aggregate.paper_task_scores(joined, (label, *shown))
+    mats, agg_tasks, runs = aggregate.score_matrices(scores)
+    if label not in mats or len(agg_tasks) < 2 or runs < aggregate.AGGREGATE_MIN_SEEDS:
+        need = f"{label} needs {aggregate.AGGREGATE_MIN_SEEDS} seeds on every task"
+        return "\n".join([*out, "", f"Aggregates: not yet ({need})."])
+    agg = aggregate.aggregates(mats)
+    out += ["", f"{rule}. {aggregate.runs_text(mats)}.", "", "| agent | IQM | 95% CI | optimality gap | 95% CI |"]
+    out.append("|---|---|---|---|---|")
+    for r in agg.itertuples():
+        out.append(
+            f"| `{r.algorithm}` | {r.iqm:.3f} | [{r.iqm_lo:.3f}, {r.iqm_hi:.3f}] | {r.optimality_gap:.3f} "
+            f"| [{r.gap_lo:.3f}, {r.gap_hi:.3f}] |"
+        )
+    out.append("")
+    for agent in shown:
+        if agent in mats:
+            p, lo, hi = aggregate.probability_of_improvement(mats[label], mats[agent])
+            out.append(f"P({label} > {agent}) = {p:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
+    return "\n".join(out)
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("study", nargs="?", default="docs/studies/mujoco-recipe", type=Path)
-    parser.add_argument("--verdict", nargs=2, metavar=("CHOSEN", "CONTROL"), help="the verdict's table instead")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--verdict", nargs=2, metavar=("CHOSEN", "CONTROL"), help="the verdict's table instead")
+    mode.add_argument("--paper", nargs=2, metavar=("LABEL", "AGAINST_DIR"), help="the paper tasks' tables instead")
     args = parser.parse_args()
-    results = pd.read_csv(args.study / "results.csv")
-    print(verdict_table(results, *args.verdict) if args.verdict else tables(results))
+    if args.paper:
+        from qbins.analysis.load import load_study
+
+        print(paper_lines(load_study(args.study), load_study(args.paper[1]), args.paper[0]))
+    else:
+        results = pd.read_csv(args.study / "results.csv")
+        print(verdict_table(results, *args.verdict) if args.verdict else tables(results))

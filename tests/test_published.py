@@ -570,3 +570,40 @@ def test_the_recipe_tables_script_prints_the_verdict_seeds_in_their_columns():
     assert "| HalfCheetah-v4 | `b` | 6,595 / - / - / - / - / - / - / - / - / - |" in lines
     assert "| Walker2d-v4 | `b` | " + " / ".join(["-"] * 10) + " |" in lines
     assert len(lines) == 2 + 6 and "`c`" not in text
+
+
+def test_the_recipe_tables_script_puts_the_label_beside_the_paper_agents_on_the_same_seeds():
+    """scripts/recipe_tables.py --paper: per task the label's final returns, then each paper agent's on
+    the label's seeds only (a later seed of theirs left out), Welch's test against the label; the
+    aggregate normalises random warm-up play to 0 and the best agent to 1 and gives P(label > agent)."""
+    from qbins.analysis.load import Study
+
+    script = _script("recipe_tables")
+
+    def study(rows):
+        runs = pd.DataFrame(rows, columns=["env", "label", "seed", "eval_return_mean"])
+        envs = sorted(set(runs.env))
+        configs = pd.DataFrame(dict(env=envs, warmup_steps=100))
+        # warm-up episodes of random play around -100 on both tasks
+        metrics = pd.DataFrame(
+            [(e, "train", "return", st, v) for e in envs for st, v in ((50, -90.0), (100, -110.0), (60, -100.0))],
+            columns=["env", "split", "metric", "step", "value"],
+        )
+        return Study(Path("."), runs, configs, metrics, pd.DataFrame())
+
+    ours = study([(t, "x", s, v + 10 * s) for t in ("A", "B") for s, v in ((1, 90.0), (2, 80.0), (3, 100.0))])
+    theirs = study(
+        [(t, "sac", s, 10.0 * s) for t in ("A", "B") for s in (1, 2, 3)]
+        + [("A", "sac", 4, 1e6), ("B", "sac", 4, 1e6)]
+        + [(t, "ce_plus", s, 50.0 + s) for t in ("A", "B") for s in (1, 2, 3)]
+    )
+    text = script.paper_lines(ours, theirs, "x")
+    lines = text.splitlines()
+    # x: 100, 100, 130 -> mean 110; sac on seeds 1-3: 10, 20, 30 -> mean 20 (seed 4's 1e6 left out)
+    assert any(ln.startswith("| A | `x` | 110 / ") and ln.endswith("(3) | |") for ln in lines)
+    sac_a = next(ln for ln in lines if ln.startswith("| A | `sac` | 20 / 20 / "))
+    assert "(3) | p = " in sac_a and "d = +" in sac_a
+    assert not any("`ctd4`" in ln for ln in lines)  # an agent the other study lacks is not shown
+    assert "(A -100.0, B -100.0)" in text  # random play, the mean of the warm-up episodes
+    assert "P(x > sac) = 1.00" in text and "P(x > ce_plus) = 1.00" in text
+    assert text.count("| A | `x` |") == 1
