@@ -267,7 +267,7 @@ def _add_train(sub) -> None:
     t.add_argument(
         "--agent",
         default=None,
-        help=f"one of: {', '.join(AGENTS)} (default ce, the paper's; ce_plus is the one qbins recommends)",
+        help=f"one of: {', '.join(AGENTS)} (default ce, the paper's; README's 'What to pick' says which to use where)",
     )
     t.add_argument("--env", default=None, help="Gymnasium id with a Box action space (default Pendulum-v1)")
     t.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
