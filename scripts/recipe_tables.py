@@ -98,6 +98,7 @@ def paper_lines(study, against, label: str, agents=PAPER_AGENTS) -> str:
     from dataclasses import replace
 
     from qbins.analysis import aggregate
+    from qbins.analysis.published import aggregate_table
     from qbins.analysis.recipe import _cell, _welch_cell
 
     ours = study.runs[study.runs.label == label]
@@ -130,15 +131,7 @@ def paper_lines(study, against, label: str, agents=PAPER_AGENTS) -> str:
     if label not in mats or len(agg_tasks) < 2 or runs < aggregate.AGGREGATE_MIN_SEEDS:
         need = f"{label} needs {aggregate.AGGREGATE_MIN_SEEDS} seeds on every task"
         return "\n".join([*out, "", f"Aggregates: not yet ({need})."])
-    agg = aggregate.aggregates(mats)
-    out += ["", f"{rule}. {aggregate.runs_text(mats)}.", "", "| agent | IQM | 95% CI | optimality gap | 95% CI |"]
-    out.append("|---|---|---|---|---|")
-    for r in agg.itertuples():
-        out.append(
-            f"| `{r.algorithm}` | {r.iqm:.3f} | [{r.iqm_lo:.3f}, {r.iqm_hi:.3f}] | {r.optimality_gap:.3f} "
-            f"| [{r.gap_lo:.3f}, {r.gap_hi:.3f}] |"
-        )
-    out.append("")
+    out += ["", f"{rule}. {aggregate.runs_text(mats)}.", "", *aggregate_table(aggregate.aggregates(mats)), ""]
     for agent in shown:
         if agent in mats:
             p, lo, hi = aggregate.probability_of_improvement(mats[label], mats[agent])
