@@ -99,7 +99,7 @@ def paper_lines(study, against, label: str, agents=PAPER_AGENTS) -> str:
 
     from qbins.analysis import aggregate
     from qbins.analysis.published import aggregate_table
-    from qbins.analysis.recipe import _cell, _welch_cell
+    from qbins.analysis.recipe import returns_cell, welch_cell
 
     ours = study.runs[study.runs.label == label]
     seeds, tasks = set(ours.seed), list(dict.fromkeys(ours.env))
@@ -115,11 +115,11 @@ def paper_lines(study, against, label: str, agents=PAPER_AGENTS) -> str:
     ]
     for task in tasks:
         a = ours[ours.env == task].eval_return_mean.to_numpy()
-        out.append(f"| {task} | `{label}` | {_cell(a)} | |")
+        out.append(f"| {task} | `{label}` | {returns_cell(a)} | |")
         for agent in shown:
             b = theirs[(theirs.env == task) & (theirs.label == agent)].eval_return_mean.to_numpy()
             if b.size:
-                out.append(f"| {task} | `{agent}` | {_cell(b)} | {_welch_cell(a, b)} |")
+                out.append(f"| {task} | `{agent}` | {returns_cell(b)} | {welch_cell(a, b)} |")
     joined = replace(
         against,
         runs=pd.concat([ours, theirs], ignore_index=True),

@@ -111,13 +111,14 @@ def matched_control(chosen: str, variants: dict | None = None) -> tuple[str | No
     return (found[0] if found else None), want
 
 
-def _cell(v) -> str:
+def returns_cell(v) -> str:
     """Final returns as "mean / IQM / 95% CI of the mean (seeds)"."""
     s = stats.describe(v)
     return f"{s['mean']:,.0f} / {s['iqm']:,.0f} / {ci_text(s['ci_low'], s['ci_high'])} ({s['n']})"
 
 
-def _welch_cell(a, b) -> str:
+def welch_cell(a, b) -> str:
+    """Welch's t-test of ``a`` against ``b`` as "p = ..., d = ..." (Cohen's d of a minus b), or why it cannot run."""
     t = stats.welch_test(a, b)
     return f"p = {t['p']:.3f}, d = {t['effect']:+.2f}" if not t["reason"] else t["reason"]
 
@@ -138,8 +139,8 @@ def verdict_lines(ours: pd.DataFrame, mats: dict[str, np.ndarray], chosen: str, 
         a, *bs = (g[g.label == lab].value.to_numpy() for lab in (chosen, *others))
         if a.size and bs[0].size:
             rows.append(
-                f"| {task} | {_cell(a)} | "
-                + " | ".join(f"{_cell(b)} | {_welch_cell(a, b)}" if b.size else "- | -" for b in bs)
+                f"| {task} | {returns_cell(a)} | "
+                + " | ".join(f"{returns_cell(b)} | {welch_cell(a, b)}" if b.size else "- | -" for b in bs)
                 + " |"
             )
     if not rows:
