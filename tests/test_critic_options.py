@@ -158,13 +158,6 @@ def test_bf16_autocast_keeps_expectation_and_projection_in_float32():
 
 
 @pytest.mark.slow
-def test_recommended_agent_learns_pendulum():
-    # 10k steps: ce_plus reached -134 to -162 on seeds 1-5 in docs/studies/critic-ablation
-    run = qbins.train("ce_plus", "Pendulum-v1", seed=1, steps=10_000, test_episodes=20, eval_every=0)
-    assert run.summary["eval_return_mean"] >= -250, run.summary
-
-
-@pytest.mark.slow
 def test_auto_support_learns_rewards_scaled_by_100():
     run = qbins.train(
         "ce",

@@ -80,8 +80,8 @@ def test_load_errors(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 2])
-def test_ce_learns_pendulum(seed):
-    # 10k steps: ce reached -133 to -164 on seeds 1-5 in docs/studies/critic-ablation (a random policy: ~-1,200)
-    run = qbins.train("ce", "Pendulum-v1", seed=seed, steps=10_000, test_episodes=20, eval_every=0)
+def test_ce_learns_pendulum():
+    # 10k steps: ce reached -133 to -164 on seeds 1-5 in docs/studies/critic-ablation (a random policy: ~-1,200);
+    # one seed catches an agent that stopped learning (test_critic_options' ce on ScaledPendulum is a second)
+    run = qbins.train("ce", "Pendulum-v1", seed=1, steps=10_000, test_episodes=20, eval_every=0)
     assert run.summary["eval_return_mean"] >= -250, run.summary

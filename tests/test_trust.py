@@ -330,6 +330,8 @@ def test_cuda_populations_give_each_seed_its_own_device_stream(tmp_path):
 
 @pytest.mark.slow
 def test_a_task_without_a_preset_learns_with_the_default_automatic_support():
+    # also the slow suite's learning test of ce_plus, the agent recommended for the paper's small tasks
+    # (on Pendulum's preset support it reached -134 to -162 at 10k, seeds 1-5, docs/studies/critic-ablation)
     import tests.faulty_envs  # noqa: F401  (CustomPendulum-v0: Pendulum without qbins's preset)
 
     run = qbins.train("ce_plus", "tests.faulty_envs:CustomPendulum-v0", seed=1, steps=10_000, test_episodes=20)
