@@ -121,6 +121,24 @@ def test_probability_of_improvement_between_agents_with_different_seed_counts():
     assert p == pytest.approx(0.375) and 0.0 <= lo <= p <= hi <= 1.0
 
 
+def test_the_array_probability_of_improvement_is_rliables_bit_for_bit():
+    """qbins's vectorised P(X > Y) replaces rliable's per-task SciPy calls inside rliable's bootstrap:
+    it must give rliable's number exactly, with ties, equal columns and NaN scores among the cases."""
+    from rliable import metrics
+
+    from qbins.analysis.aggregate import improvement_probability
+
+    rng = np.random.default_rng(3)
+    for case in range(400):
+        n, m, tasks = rng.integers(1, 9, size=3)
+        x = rng.integers(0, 3, (n, tasks)).astype(float) if case % 2 else rng.normal(size=(n, tasks))
+        y = x.copy() if case % 5 == 0 else rng.integers(0, 3, (m, tasks)).astype(float)
+        if case % 7 == 0:
+            x[0, -1] = np.nan
+        want, got = metrics.probability_of_improvement(x, y), improvement_probability(x, y)
+        assert got == want or (np.isnan(got) and np.isnan(want)), (x, y)
+
+
 def test_paper_task_scores_put_random_play_at_0_and_the_best_agent_at_1(tmp_path):
     from types import SimpleNamespace
 

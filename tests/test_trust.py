@@ -31,8 +31,15 @@ def _train(env, out, marker, *extra, agent="ce", started=at_a_terminal):
     return subprocess.run(cmd, capture_output=True, text=True, env=env_vars, preexec_fn=started)
 
 
-@pytest.mark.parametrize("fault,rc", [("Interrupted", 130), ("Terminated", 143)])
-@pytest.mark.parametrize("agent", ["ce", "sac"])
+@pytest.mark.parametrize(
+    "fault,rc,agent",
+    [
+        ("Interrupted", 130, "ce"),
+        ("Terminated", 143, "sac"),  # each signal and each agent once in the fast suite, the other pairs slow
+        pytest.param("Terminated", 143, "ce", marks=pytest.mark.slow),
+        pytest.param("Interrupted", 130, "sac", marks=pytest.mark.slow),
+    ],
+)
 def test_a_signal_mid_episode_saves_and_resume_is_bit_identical(tmp_path, fault, rc, agent):
     env = f"tests.faulty_envs:{fault}Pendulum-v0"  # the signal comes at step 150, mid-episode (200 steps)
     done = tmp_path / "fired"

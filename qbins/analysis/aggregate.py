@@ -108,17 +108,28 @@ def aggregates(normalised: dict[str, np.ndarray], reps: int = 2000, seed: int = 
     return pd.DataFrame(rows)
 
 
+def improvement_probability(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's ``metrics.probability_of_improvement`` in one array expression, equal to it bit for
+    bit: per task the Mann-Whitney U of X over Y divided by n_x n_y, i.e. the fraction of run pairs
+    with x > y, ties counting one half (Agarwal et al. 2021, eq. for P(X > Y)); averaged over tasks.
+    rliable calls SciPy's ``mannwhitneyu`` once per task and bootstrap sample (~2 ms each), which
+    made every CI take seconds. A task with a NaN score gives NaN, as SciPy does."""
+    pairs_x, pairs_y = x[:, None, :], y[None, :, :]  # (n_x, 1, T), (1, n_y, T)
+    u = (pairs_x > pairs_y).sum((0, 1)) + 0.5 * (pairs_x == pairs_y).sum((0, 1))  # (T,)
+    per_task = u / (x.shape[0] * y.shape[0])
+    per_task = np.where(np.isnan(x).any(0) | np.isnan(y).any(0), np.nan, per_task)
+    return float(np.mean(per_task))
+
+
 def probability_of_improvement(
     x: np.ndarray, y: np.ndarray, reps: int = 2000, seed: int = 0
 ) -> tuple[float, float, float]:
-    """P(X > Y) averaged over tasks (rliable), with its stratified bootstrap 95% CI; (runs, tasks) each."""
+    """P(X > Y) averaged over tasks (rliable's definition, ``improvement_probability``), with
+    rliable's stratified bootstrap 95% CI; (runs, tasks) each."""
     from rliable import library as rly
-    from rliable import metrics
 
     with _seeded_bootstrap(seed) as rs:
-        point, ci = rly.get_interval_estimates(
-            {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps, random_state=rs
-        )
+        point, ci = rly.get_interval_estimates({"x,y": (x, y)}, improvement_probability, reps=reps, random_state=rs)
     lo, hi = np.asarray(ci["x,y"], float).ravel()
     return float(np.asarray(point["x,y"]).ravel()[0]), float(lo), float(hi)
 
