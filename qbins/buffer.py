@@ -12,8 +12,9 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from scipy.signal import lfilter
 from torch import Tensor
+
+from qbins.functional.returns import discounted_return_to_go
 
 
 class Batch(NamedTuple):
@@ -23,11 +24,6 @@ class Batch(NamedTuple):
     next_obs: Tensor  # (B, O)
     terminated: Tensor  # (B,) float, 1 = terminal
     return_to_go: Tensor  # (B,) episodic lower bound, -inf where unknown
-
-
-def discounted_return_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
-    """G_t = r_t + gamma G_{t+1}, G_T = r_T (reverse discounted cumulative sum)."""
-    return np.ascontiguousarray(lfilter([1.0], [1.0, -gamma], rewards[::-1].astype(np.float64))[::-1])
 
 
 class ReplayBuffer:

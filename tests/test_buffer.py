@@ -7,6 +7,21 @@ from qbins.buffer import ReplayBuffer, discounted_return_to_go
 def test_discounted_return_to_go_by_hand():
     g = discounted_return_to_go(np.array([1.0, 2.0, 3.0]), 0.5)
     assert np.allclose(g, [1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3])
+    assert discounted_return_to_go(np.array([]), 0.9).shape == (0,)
+
+
+def test_discounted_return_to_go_is_scipys_lfilter_bit_for_bit():
+    """The loop replaced ``lfilter([1], [1, -gamma], reversed rewards)``: committed studies' lower bounds
+    and automatic supports depend on its exact numbers."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(0)
+    for gamma in (0.0, 0.5, 0.99, 0.995, 1.0, float(rng.random())):
+        for n in (1, 2, 200, 1000):
+            r = rng.normal(size=n) * 100.0
+            r = r.astype(np.float32) if n % 2 else r
+            want = lfilter([1.0], [1.0, -gamma], r[::-1].astype(np.float64))[::-1]
+            assert np.array_equal(discounted_return_to_go(r, gamma), want), (gamma, n)
 
 
 def fill(buf, rewards, terminated):

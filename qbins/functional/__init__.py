@@ -1,1 +1,1 @@
-"""Pure maths: categorical projection and losses, Gaussian fusion, Polyak averaging."""
+"""Pure maths: categorical projection and losses, Gaussian fusion, Polyak averaging, discounted returns."""

@@ -168,13 +168,14 @@ def auto_support(rewards, episode_ends, gamma: float, reach: float = 0.0) -> tup
     trained policy's ~350-1,100). Always holds 0; everything stays in the task's units.
     """
     import numpy as np
-    from scipy.signal import lfilter
+
+    from qbins.functional.returns import discounted_return_to_go
 
     r = np.asarray(rewards, dtype=np.float64)
     if r.size == 0:
         raise ValueError("the automatic support needs at least one warm-up transition")
     bounds = sorted({int(e) + 1 for e in episode_ends if 0 <= int(e) < r.size - 1} | {0, r.size})
-    g = np.concatenate([lfilter([1.0], [1.0, -gamma], r[a:b][::-1])[::-1] for a, b in zip(bounds[:-1], bounds[1:])])
+    g = np.concatenate([discounted_return_to_go(r[a:b], gamma) for a, b in zip(bounds[:-1], bounds[1:])])
     lo, hi = min(float(g.min()), 0.0), max(float(g.max()), 0.0)
     span = max(hi - lo, 1e-3)
     if reach > 0:
