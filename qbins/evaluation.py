@@ -54,7 +54,7 @@ def q_accuracy(agent, env, episodes: int, seed: int, gamma: float) -> dict[str, 
     """
     import torch
 
-    from qbins.buffer import discounted_return_to_go
+    from qbins.functional.returns import discounted_return_to_go
 
     states, returns = [], []
     for ep in range(episodes):
