@@ -25,7 +25,7 @@ Exploration = Literal["gaussian", "ou"]
 Fusion = Literal["interpolated", "kalman"]
 Precision = Literal["fp32", "bf16"]
 Target = Literal["c51", "hl_gauss", "two_hot"]
-Loss = Literal["ce", "kl", "hellinger", "wasserstein"]
+Loss = Literal["ce", "kl", "hellinger", "wasserstein", "mse"]
 TwinReduce = Literal["min", "mean"]
 CriticInit = Literal["default", "neutral"]
 Support = Literal["fixed", "auto", "scaled"]
@@ -103,13 +103,19 @@ class Config:
         "c51",
         "categorical critic's target: c51 (project r + gamma z, Alg. 1), hl_gauss or two_hot (of r + gamma E[Z'])",
     )
-    loss: Loss = _f("ce", "categorical critic's loss: ce, kl (same gradient as ce), hellinger, wasserstein")
+    loss: Loss = _f(
+        "ce",
+        "categorical critic's loss: ce, kl (same gradient as ce), hellinger, wasserstein, or mse (the same network "
+        "regressed: 0.5 (E[Z] - y)^2 to the scalar target clamped into the support; an ablation)",
+    )
     hl_gauss_sigma: float = _f(0.75, "HL-Gauss sigma as a ratio of the bin width dz (Stop Regressing: 0.75)")
     twin_reduce: TwinReduce = _f(
         "min", "two categorical critics: min (target of the smaller-mean critic, per sample) or mean (of the two)"
     )
     critic_init: CriticInit = _f(
-        "default", "categorical output layer: default, or neutral (first prediction centred at critic_init_value)"
+        "default",
+        "categorical and scalar critics' output layer: default, or neutral (weights shrunk 100-fold, first prediction "
+        "centred at critic_init_value: a near-flat Q)",
     )
     critic_init_value: float | None = _f(None, "centre of the neutral start (None: 0, clamped into the support)")
     layer_norm: bool = _f(False, "LayerNorm before every hidden ReLU of every MLP (actor and critics)")
@@ -402,7 +408,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 # V_min/V_max: returns range from hundreds below zero to ~12,000 and differ per task, so the
 # categorical critics take ``support=auto`` (see ``resolve``). v5 changed the tasks' models and
 # defaults (e.g. Ant's contact forces), so its ids are presets of their own with the same settings.
-MUJOCO_TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant")
+MUJOCO_TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid")
 _MUJOCO = dict(
     steps=1_000_000,
     warmup_steps=5_000,

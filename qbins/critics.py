@@ -61,6 +61,15 @@ class ScalarCritic(nn.Module):
         loss = 0.5 * F.mse_loss(q, target.expand_as(q), reduction="none").mean(1).sum()
         return loss, {"q_mean": q.mean().detach(), "target_q_mean": target.mean()}
 
+    @torch.no_grad()
+    def init_neutral(self, value: float | None = None) -> None:
+        """The categorical critic's neutral start in scalar form: the output layer's weights shrink
+        100-fold and its bias becomes ``value`` (0 if None), so that Q starts near-flat at that value
+        over states and actions (its spread and its action gradient 100 times smaller)."""
+        last = self.net.layers[-1]
+        last.weight.mul_(0.01)
+        last.bias.fill_(0.0 if value is None else float(value))
+
 
 class CategoricalCritic(nn.Module):
     """Classification critic: E members (1, or 2 for twin critics) of K logits over fixed atoms.
@@ -68,7 +77,8 @@ class CategoricalCritic(nn.Module):
     Targets (``target``): ``c51`` projects the Bellman-shifted next distribution r + gamma z
     onto the atoms (Kim 2025, Alg. 1; Bellemare et al. 2017); ``two_hot`` / ``hl_gauss`` encode the
     scalar TD target y = r + gamma (1 - d) E[Z'] ("Stop Regressing", Farebrother et al. 2024).
-    Losses (``loss``): ce, kl, hellinger, wasserstein (``qbins.functional.categorical``).
+    Losses (``loss``): ce, kl, hellinger, wasserstein (``qbins.functional.categorical``); ``mse``
+    regresses the expected value E_p[Z] on the scalar target clamped into the support (an ablation).
     Twin members (``twin_reduce``): ``min`` takes, per sample, the next distribution of the member
     whose expected value is smaller (FastTD3), and the actor maximises the smaller expectation;
     ``mean`` averages the two distributions (BRC). Expectations run in float32 under autocast.
@@ -124,12 +134,14 @@ class CategoricalCritic(nn.Module):
     @torch.no_grad()
     def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Tensor:
         next_probs = self.probs(next_obs, next_act)  # (B, K)
-        if self.target_kind == "c51":  # the bonus shifts every atom of the next distribution
+        if self.target_kind == "c51" and self.loss_name != "mse":  # the bonus shifts every atom of the next one
             return cat.project(next_probs, reward, terminated, gamma, self.atoms, lower_bound, next_bonus)
         next_value = (next_probs * self.atoms).sum(-1)  # (B,)
         if next_bonus is not None:  # two-hot / HL-Gauss: added to the scalar target, as a scalar critic does
             next_value = next_value + next_bonus
         y = _bound(_bootstrap(reward, terminated, gamma, next_value), lower_bound)  # (B,)
+        if self.loss_name == "mse":  # the scalar target, clamped into the support as two-hot / HL-Gauss clamp it
+            return y.clamp(self.atoms[0], self.atoms[-1])
         if self.target_kind == "two_hot":
             return cat.two_hot(y, self.atoms)
         return cat.hl_gauss(y, self.atoms, self.sigma_ratio * self.dz)
@@ -144,13 +156,20 @@ class CategoricalCritic(nn.Module):
         return cat.wasserstein(logits, target, self.atoms)
 
     def loss(self, obs, act, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Sum over members of the batch mean of the distribution loss; ``loss="mse"``: of
+        0.5 (E_p[Z] - y)^2 with ``target`` the scalar y (B,), as ``ScalarCritic.loss`` (an ablation:
+        the same network and start, regressed)."""
         logits = self.all_logits(obs, act)  # (E, B, K)
         probs = self._combine(torch.softmax(logits.detach(), -1))  # (B, K)
+        mse = self.loss_name == "mse"
         metrics = {
             "q_mean": (probs * self.atoms).sum(-1).mean(),
-            "target_q_mean": (target * self.atoms).sum(-1).mean(),
+            "target_q_mean": target.mean() if mse else (target * self.atoms).sum(-1).mean(),
             "edge_mass": (probs[:, 0] + probs[:, -1]).mean(),
         }
+        if mse:
+            q = cat.expectation(logits, self.atoms)  # (E, B)
+            return 0.5 * (q - target).square().mean(-1).sum(), metrics
         return self._loss(logits, target).mean(-1).sum(), metrics  # (E, B) -> sum over members of the means
 
     @torch.no_grad()

@@ -18,12 +18,12 @@ CATEGORICAL_KEYS = frozenset(
         "loss",
         "hl_gauss_sigma",
         "twin_reduce",
-        "critic_init",
-        "critic_init_value",
         "support",
         "support_reach",
     }
 )
+# the neutral start: read by categorical and scalar critics (not by the Gaussian one)
+INIT_KEYS = frozenset({"critic_init", "critic_init_value"})
 GAUSSIAN_KEYS = frozenset({"fusion"})
 DETERMINISTIC_KEYS = frozenset({"exploration", "exploration_noise", "policy_delay", "target_noise", "noise_clip"})
 SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy"})
@@ -42,14 +42,15 @@ class AgentSpec:
 
     def uses(self, key: str, cfg: Any = None) -> bool:
         """Whether this agent reads config ``key`` (given ``cfg``, also the keys one setting switches off)."""
-        own = {"categorical": CATEGORICAL_KEYS, "gaussian": GAUSSIAN_KEYS}.get(self.critic, frozenset())
+        own = {"categorical": CATEGORICAL_KEYS | INIT_KEYS, "scalar": INIT_KEYS, "gaussian": GAUSSIAN_KEYS}[self.critic]
         own |= DETERMINISTIC_KEYS if self.actor == "deterministic" else SAC_KEYS
-        if key in (CATEGORICAL_KEYS | GAUSSIAN_KEYS | DETERMINISTIC_KEYS | SAC_KEYS) - own:
+        if key in (CATEGORICAL_KEYS | INIT_KEYS | GAUSSIAN_KEYS | DETERMINISTIC_KEYS | SAC_KEYS) - own:
             return False
         if cfg is not None:
             off = {
                 "twin_reduce": cfg.n_critics == 1,
-                "hl_gauss_sigma": cfg.target != "hl_gauss",
+                "hl_gauss_sigma": cfg.target != "hl_gauss" or cfg.loss == "mse",
+                "target": cfg.loss == "mse",  # a scalar target: the target kind does not enter
                 "critic_init_value": cfg.critic_init != "neutral",
                 "support_reach": cfg.support != "auto",
                 "noise_clip": cfg.target_noise == 0,

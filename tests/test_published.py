@@ -476,7 +476,7 @@ def test_each_candidate_has_its_matched_control_in_the_grid(env):
     reward scale. The first control screened, ``sac_matched``, lacks the LayerNorm and matches none."""
     from qbins.analysis.recipe import matched_control, recipe_candidates
     from qbins.config import Config, resolve
-    from qbins.registry import CATEGORICAL_KEYS
+    from qbins.registry import CATEGORICAL_KEYS, INIT_KEYS
     from qbins.study.grid import RECIPE_VARIANTS, matched_sets
 
     assert matched_sets(dict(support="scaled", obs_norm=True, gamma="auto", init_alpha=1.0)) == dict(
@@ -489,7 +489,9 @@ def test_each_candidate_has_its_matched_control_in_the_grid(env):
     assert matched_control("sac_ce") == ("sac_ln", dict(layer_norm=True))
     assert "sac_matched" not in {matched_control(lab)[0] for lab in recipe_candidates()}
     # v_min: the support's lowest atom, which a scalar critic reads only as lower_bound=vmin (off in both)
-    keys = [f.name for f in fields(Config) if f.name not in CATEGORICAL_KEYS | {"agent", "reward_scale", "v_min"}]
+    # the neutral start is the critic's own (its scalar form is an ablation label of its own)
+    skip = CATEGORICAL_KEYS | INIT_KEYS | {"agent", "reward_scale", "v_min"}
+    keys = [f.name for f in fields(Config) if f.name not in skip]
     for lab in recipe_candidates():
         control, want = matched_control(lab)
         assert RECIPE_VARIANTS[control] == ("sac", want) and control == "sac_ln" + lab[len("sac_ce") :]

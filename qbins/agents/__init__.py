@@ -49,7 +49,10 @@ def _categorical(cfg: Config, obs_dim: int, act_dim: int) -> CategoricalCritic:
 def _scalar(cfg: Config, obs_dim: int, act_dim: int) -> ScalarCritic:
     # the actor maximises Q_1 behind a deterministic actor (TD3), min_j Q_j behind SAC's
     reduce = "first" if get_agent_spec(cfg.agent).actor == "deterministic" else "min"
-    return ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, reduce, cfg.layer_norm)
+    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, reduce, cfg.layer_norm)
+    if cfg.critic_init == "neutral":
+        critic.init_neutral(cfg.critic_init_value)
+    return critic
 
 
 def _gaussian(cfg: Config, obs_dim: int, act_dim: int) -> GaussianCritic:

@@ -11,7 +11,7 @@ from qbins.agents import AGENTS, get_agent_spec
 from qbins.config import Config, resolve
 from qbins.envs import PAPER_TASKS, canonical_env_id, check_env_id
 from qbins.errors import QbinsError
-from qbins.registry import CATEGORICAL_KEYS
+from qbins.registry import CATEGORICAL_KEYS, INIT_KEYS
 
 ALL_AGENTS = ("ce", "kl", "sac", "td3", "ctd4")
 
@@ -136,8 +136,9 @@ def matched_sets(sets: dict[str, Any], agent: str = "sac_ce", control: str = "sa
     and that ``control`` does not already have, the support's scaling as the same reward scale
     (``support=scaled`` -> ``reward_scale=auto``; a support in task units has no counterpart)."""
     base = {**{f.name: f.default for f in fields(Config)}, **get_agent_spec(control).defaults}
-    own = {k: v for k, v in get_agent_spec(agent).defaults.items() if k not in CATEGORICAL_KEYS and base.get(k) != v}
-    out = {**own, **{k: v for k, v in sets.items() if k not in CATEGORICAL_KEYS}}  # a variant's own settings as given
+    critic_own = CATEGORICAL_KEYS | INIT_KEYS  # the neutral start is the critic's (its own ablation, below)
+    own = {k: v for k, v in get_agent_spec(agent).defaults.items() if k not in critic_own and base.get(k) != v}
+    out = {**own, **{k: v for k, v in sets.items() if k not in critic_own}}  # a variant's own settings as given
     if sets.get("support") == "scaled":
         out["reward_scale"] = "auto"
     return out
@@ -153,6 +154,20 @@ RECIPE_VARIANTS.update(
         if agent == "sac_ce"
     }
 )
+
+
+# Why the chosen variant helps (docs/mujoco.md, "Why it helps"): each label differs from it, or from its
+# matched control, in one thing. Not screening candidates (``qbins.analysis.recipe.recipe_candidates``).
+_CHOSEN = "sac_ce_scaled_obs_gamma"
+RECIPE_ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
+    # the categorical network, start and support as they are, trained with MSE on its expected value
+    f"{_CHOSEN}_mse": ("sac_ce", dict(_RECIPE, loss="mse")),
+    # the matched control with the neutral start in scalar form (a near-flat first Q)
+    "sac_ln_scaled_obs_gamma_neutral": ("sac", dict(matched_sets(_RECIPE), critic_init="neutral")),
+    # the target kind, the loss still cross-entropy
+    f"{_CHOSEN}_two_hot": ("sac_ce", dict(_RECIPE, target="two_hot")),
+    f"{_CHOSEN}_c51": ("sac_ce", dict(_RECIPE, target="c51")),
+}
 
 
 # two updates per env step: every variant at 2, so that whichever the rule chooses runs beside its
@@ -206,7 +221,7 @@ STUDIES = {
     "critic": _critic,
     "losses": _losses,
     "timing": _timing,
-    "recipe": _variants(RECIPE_VARIANTS),
+    "recipe": _variants({**RECIPE_VARIANTS, **RECIPE_ABLATIONS}),
     "recipe_ups2": _variants(RECIPE_UPS2_VARIANTS),
 }
 
