@@ -57,13 +57,20 @@ class Run:
             )
         return chosen
 
+    @property
+    def finished(self) -> bool:
+        """False for a run loaded while unfinished (interrupted or killed): its policy is the one of its
+        last resume point (``summary["total_steps"]`` of ``config.steps``)."""
+        return not self.summary.get("unfinished", False)
+
     def __repr__(self) -> str:
         s = self.summary
         ret = s.get("eval_return_mean")
         test = f", test return {ret:.1f} over {s.get('eval_episodes')} episodes" if isinstance(ret, float) else ""
         where = f", path={str(self.path)!r}" if self.path is not None else ""
         steps = s.get("total_steps", self.config.steps)
-        return f"Run({self.config.agent} on {self.config.env}, seed {self.config.seed}, {steps:,} steps{test}{where})"
+        done = f"{steps:,} steps" if self.finished else f"unfinished at step {steps:,} of {self.config.steps:,}"
+        return f"Run({self.config.agent} on {self.config.env}, seed {self.config.seed}, {done}{test}{where})"
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action for ``obs`` in the env's action bounds (like SB3's ``predict``, without state)."""
@@ -195,7 +202,13 @@ def train_population(
     ]
 
 
-def resume(run_dir: str | Path, progress: bool | None = False, *, steps: int | None = None) -> Run:
+def resume(
+    run_dir: str | Path,
+    progress: bool | None = False,
+    *,
+    steps: int | None = None,
+    callbacks: Sequence[Callable] = (),
+) -> Run:
     """Continue a killed run from its last checkpoint (``run_dir/resume.pt``); the finished run is
     bit-identical to one that was never interrupted (timings aside).
 
@@ -203,7 +216,12 @@ def resume(run_dir: str | Path, progress: bool | None = False, *, steps: int | N
     is extended to ``steps`` in all with its replay buffer, optimisers, RNG streams and schedules,
     like SB3's ``learn(..., reset_num_timesteps=False)``: extending a 2,000-step run to 4,000 gives
     the 4,000-step run bit for bit, unless something in its config was decided for the earlier
-    budget (``compile="auto"``, which is then kept and said)."""
+    budget (``compile="auto"``, which is then kept and said).
+
+    Nothing in ``run_dir`` changes until the run has loaded and is about to take its first step: a
+    resume.pt that cannot be read or does not fit leaves every file as it was. During an extension
+    the finished run's summary is ``previous_summary.json`` and its checkpoint.pt stays, so that an
+    interrupted extension can still be loaded and evaluated (from its newer resume.pt)."""
     path = Path(run_dir)
     if not path.is_dir():
         raise QbinsError(f"run directory {str(path)!r} does not exist")
@@ -232,11 +250,17 @@ def resume(run_dir: str | Path, progress: bool | None = False, *, steps: int | N
             raise QbinsError(
                 f"cannot extend {str(path)!r} with more steps: it ended on its episode budget (episodes={cfg.episodes})"
             )
-        reopen_finished_run(path)
-    if steps is not None and steps != cfg.steps:
-        cfg = cfg.replace(steps=steps)
-        io.write_json(path / "config.json", cfg.to_dict())
-    summary, trained = _train(cfg, path, progress=progress, resume=True)
+    finished = (path / "summary.json").is_file()
+    extended = steps is not None and steps != cfg.steps
+    cfg = cfg.replace(steps=steps) if extended else cfg
+
+    def reopen() -> None:  # once the run has loaded: a run that cannot start changes no file
+        if finished:
+            reopen_finished_run(path)
+        if extended:
+            io.write_json(path / "config.json", cfg.to_dict())
+
+    summary, trained = _train(cfg, path, progress=progress, resume=True, callbacks=callbacks, on_start=reopen)
     return Run(cfg, trained, summary, path)
 
 
@@ -246,12 +270,20 @@ def load(run_dir: str | Path, env: EnvLike | None = None) -> Run:
     ``env``: the task to act and evaluate on (an id, an instance or a factory), needed for a run
     trained on a factory or an env instance, whose id exists only in the process that trained it."""
     path = Path(run_dir)
-    ckpt_path = path / "checkpoint.pt"
     if not path.is_dir():
         raise QbinsError(f"run directory {str(path)!r} does not exist")
+    finished = (path / "summary.json").is_file()
+    ckpt_path = path / ("checkpoint.pt" if finished or not (path / RESUME_FILE).is_file() else RESUME_FILE)
     if not ckpt_path.is_file():
-        raise QbinsError(f"run directory {str(path)!r} has no checkpoint.pt: is it a finished qbins run?")
+        raise QbinsError(
+            f"run directory {str(path)!r} has neither checkpoint.pt nor {RESUME_FILE}: is it a qbins run "
+            "(one killed before its first checkpoint has no policy)?"
+        )
     ckpt = load_torch(ckpt_path)
+    if not finished:  # an interrupted run: the policy at its last resume point
+        saved, ckpt = ckpt, ckpt.get("agent")
+        if not isinstance(ckpt, dict) or not isinstance(saved.get("loop"), dict):
+            raise QbinsError(f"cannot load {str(ckpt_path)!r}: not a valid qbins checkpoint (no agent in it)")
     try:
         cfg = Config.from_dict(ckpt["config"]).replace(device="cpu")
         announce_import(cfg.env, str(ckpt_path))
@@ -260,5 +292,8 @@ def load(run_dir: str | Path, env: EnvLike | None = None) -> Run:
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise QbinsError(f"cannot load {str(ckpt_path)!r}: not a valid qbins checkpoint ({reason[:200]})") from None
-    summary = io.read_json(path / "summary.json") if (path / "summary.json").is_file() else {}
+    if finished:
+        summary = io.read_json(path / "summary.json")
+    else:
+        summary = {"unfinished": True, "total_steps": int(saved["loop"]["step"]), "agent": cfg.agent, "env": cfg.env}
     return Run(cfg, agent, summary, path, env_id(env) if env is not None else None)

@@ -22,6 +22,7 @@ def _train(args: argparse.Namespace) -> int:
     from qbins.envs import dims, make_env
 
     if args.resume is not None:
+        _refuse_with_resume(args)
         run = api.resume(args.resume, progress=True, steps=args.steps)
         print(summary_lines(run.summary, args.resume))
         return 0
@@ -76,6 +77,22 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _refuse_with_resume(args: argparse.Namespace) -> None:
+    """``--resume`` continues a run with its own settings: every other flag but ``--steps`` would be
+    ignored, so it is refused, each one named."""
+    given = [f"--set {kv}" for kv in args.set or ()]
+    given += [f"--{k} {getattr(args, k)}" for k in ("agent", "env", "seed", "out", "config", "device")
+              if getattr(args, k) is not None]  # fmt: skip
+    if args.compile is not None:
+        given.append("--compile" if args.compile else "--no-compile")
+    given += [f"--{flag}" for flag in ("no-eval", "dry-run", "force") if getattr(args, flag.replace("-", "_"))]
+    if given:
+        raise QbinsError(
+            f"--resume {args.resume!r} continues the run with its own settings (its config.json): refusing "
+            f"{', '.join(given)}; only --steps may change on a resume (train a new run to change the others)"
+        )
+
+
 def summary_lines(s: dict, out) -> str:
     """The few lines ``qbins train`` ends with: where the run is and what it measured (the rest is in
     its summary.json)."""
@@ -106,11 +123,19 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     run = api.load(args.run_dir, env=args.env)
+    if not run.finished:
+        at = run.summary["total_steps"]
+        print(
+            f"qbins: {args.run_dir} is unfinished: evaluating its policy at step {at:,} of {run.config.steps:,} "
+            "(its resume.pt; qbins train --resume RUN_DIR continues it)",
+            file=sys.stderr,
+        )
     returns = run.evaluate(args.episodes, seed=args.seed)
     result = {
         "run_dir": str(run.path),
         "agent": run.config.agent,
         "env": run.config.env,
+        **({} if run.finished else {"unfinished": True, "step": run.summary["total_steps"]}),
         "episodes": int(returns.size),
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,13 +48,16 @@ def train(
     resume: bool = False,
     callbacks=(),
     wandb_group: str | None = None,
+    on_start: Callable[[], None] | None = None,
 ) -> tuple[dict[str, Any], Any]:
     """Train ``cfg.agent`` on ``cfg.env`` for ``cfg.steps`` steps (or ``cfg.episodes`` episodes);
     write the run to ``out``. It is ``train_population([cfg], [out])``: a population of one.
 
     ``out`` must not already hold a run unless ``overwrite`` (start again) or ``resume``
     (continue from ``out/resume.pt``). Returns ``(summary, agent)``; the summary is also
-    written to ``out/summary.json``, last and atomically. A run that fails raises.
+    written to ``out/summary.json``, last and atomically. A run that fails raises. ``on_start``:
+    called once everything is built and loaded, before the first step (an extension reopens
+    the finished run there, so that a run that cannot start changes no file).
     """
     [(result, agent)] = train_population(
         [cfg],
@@ -64,6 +67,7 @@ def train(
         resume=resume,
         callbacks=callbacks,
         wandb_group=wandb_group,
+        on_start=on_start,
     )
     if isinstance(result, BaseException):
         raise result
@@ -79,6 +83,7 @@ def train_population(
     resume: bool = False,
     callbacks=(),
     wandb_group: str | None = None,
+    on_start: Callable[[], None] | None = None,
 ) -> list[tuple[dict[str, Any] | BaseException, Any]]:
     """Train S seeds of one (task, agent) config in one process: a population.
 
@@ -120,12 +125,15 @@ def train_population(
     pinned = saved[0]["loop"].get("threads") if resume and base.threads == 0 else None
     threads = ThreadShare(pinned or base.threads)  # resumed with threads=0: the count it had when it saved
     try:
-        return _train(cfgs, outs, saved, threads, progress, overwrite, resume, callbacks, wandb_group)
+        return _train(cfgs, outs, saved, threads, progress, overwrite, resume, callbacks, wandb_group, on_start)
     finally:
         threads.close()
 
 
-def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool, callbacks=(), group=None):
+def _train(
+    cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, resume: bool, callbacks=(), group=None,
+    on_start=None,
+):  # fmt: skip
     members = [make_member(c, o, s, overwrite, resume, group) for c, o, s in zip(cfgs, outs, saved)]
     for m in members:
         m.callbacks = callbacks
@@ -142,6 +150,8 @@ def _train(cfgs, outs, saved, threads: ThreadShare, progress, overwrite: bool, r
     for m in members:
         _start_episode(m, clock)
     extra = dict(compiled=compiled, compile_reason=compile_reason, population_size=len(members))
+    if on_start is not None:
+        on_start()
     with Signals() as signals:
         _loop(members, population, clock, extra, threads, bar, signals)
     bar.close()

@@ -19,7 +19,7 @@ from qbins.envs import dims, make_env
 from qbins.errors import QbinsError
 from qbins.training.episodes import Episode, check_can_update, step_bound
 from qbins.training.recording import Recorder, tb_writer, wandb_run
-from qbins.training.rundir import load_into, prepare_run_dir
+from qbins.training.rundir import RESUME_FILE, load_into, prepare_run_dir
 from qbins.training.state import LoopState, get_torch_rng, seed_everything, set_rng_state, set_torch_rng
 
 
@@ -95,9 +95,15 @@ def make_member(
     m.reset_seed = cfg.seed
     if saved is not None:
         io.remove_stale_temps(out)
-        m.state = LoopState(**saved["loop"])
-        load_into(agent, saved["agent"])
-        buffer.load_state_dict(saved["buffer"])
+        try:
+            m.state = LoopState(**saved["loop"])
+            load_into(agent, saved["agent"])
+            buffer.load_state_dict(saved["buffer"])
+        except (KeyError, TypeError, RuntimeError, ValueError) as e:
+            reason = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            raise QbinsError(
+                f"cannot resume {str(out)!r}: its {RESUME_FILE} does not fit this qbins or this task ({reason})"
+            ) from None
         if "episode" in saved:  # written mid-episode on a signal: replay the episode to where it stopped
             replay_episode(m, saved["episode"])
             set_rng_state(saved["rng"], env, sampler)

@@ -18,7 +18,12 @@ RESUME_FILE = "resume.pt"
 METRIC_COLUMNS = ["split", "step", "episode", "wall_time_s", "metric", "value"]
 
 
-RUN_FILES = ("config.json", "summary.json", "metrics.csv", "checkpoint.pt", RESUME_FILE, "tb", "wandb", "error.json")
+# a finished run's summary while an extension of it is under way (summary.json's absence means unfinished)
+PREVIOUS_SUMMARY = "previous_summary.json"
+RUN_FILES = (
+    "config.json", "summary.json", "metrics.csv", "checkpoint.pt", RESUME_FILE, "tb", "wandb", "error.json",
+    PREVIOUS_SUMMARY,
+)  # fmt: skip
 
 
 def prepare_run_dir(out: Path, overwrite: bool) -> None:
@@ -47,15 +52,18 @@ def write_run(
     io.write_csv(out / "metrics.csv", pd.DataFrame(rows, columns=METRIC_COLUMNS))
     io.write_torch(out / "checkpoint.pt", ckpt)
     io.write_json(out / "summary.json", summary)
+    (out / PREVIOUS_SUMMARY).unlink(missing_ok=True)
     if not keep_resume:
         (out / RESUME_FILE).unlink(missing_ok=True)
 
 
 def reopen_finished_run(out: Path) -> None:
-    """Make a finished run an unfinished one again, to extend it from its kept ``resume.pt``:
-    summary.json first (its absence means unfinished), then the final files the extension rewrites."""
-    for name in ("summary.json", "checkpoint.pt", "metrics.csv"):
-        (out / name).unlink(missing_ok=True)
+    """Make a finished run an unfinished one again, to extend it from its kept ``resume.pt``: its
+    summary.json becomes ``previous_summary.json`` (summary.json's absence means unfinished); its
+    checkpoint.pt and metrics.csv stay until the extension writes its own, so that an interrupted
+    extension still holds an evaluable policy (``qbins.load`` takes the newer one, in resume.pt)."""
+    if (out / "summary.json").is_file():
+        (out / "summary.json").replace(out / PREVIOUS_SUMMARY)
 
 
 def own_copy(obj):

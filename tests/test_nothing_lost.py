@@ -1,0 +1,144 @@
+"""Nothing lost, nothing silently different: a failed extension changes no file, an interrupted run
+or extension can be loaded and evaluated, ``--resume`` refuses the flags it would ignore."""
+
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+
+import qbins
+from qbins import io
+from qbins.cli import main
+from qbins.errors import QbinsError
+from tests.test_extend import BASE
+
+
+def _files(run_dir):
+    """Every file of the run (TensorBoard's too) by relative path, with its bytes."""
+    return {str(p.relative_to(run_dir)): p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fin") / "r"
+    qbins.train("ce", "Pendulum-v1", steps=300, out=out, progress=False, **BASE)
+    return out
+
+
+def _copy(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _corrupt(path):
+    path.write_bytes(b"not a checkpoint at all")
+
+
+def _other_version(path):
+    saved = torch.load(path, weights_only=True)
+    sd = saved["agent"]["state_dict"]
+    sd.pop(next(iter(sd)))  # a network without one of its tensors: a file from another qbins
+    torch.save(saved, path)
+
+
+@pytest.mark.parametrize("spoil", [_corrupt, _other_version])
+def test_a_failed_extension_leaves_every_file_of_the_finished_run_byte_identical(finished, tmp_path, spoil):
+    run = _copy(finished, tmp_path / "r")
+    spoil(run / "resume.pt")
+    before = _files(run)
+    with pytest.raises(QbinsError, match="resume.pt"):
+        qbins.resume(run, steps=600)
+    assert _files(run) == before
+    assert qbins.load(run).summary["total_steps"] == 300  # still the finished run
+
+
+def test_a_failed_extension_from_the_cli_is_one_line_and_changes_nothing(finished, tmp_path, capsys):
+    run = _copy(finished, tmp_path / "r")
+    _corrupt(run / "resume.pt")
+    before = _files(run)
+    assert main(["train", "--resume", str(run), "--steps", "600"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "resume.pt" in err and "not a valid qbins checkpoint" in err
+    assert _files(run) == before
+
+
+def _interrupt_at(step):
+    """A callback that sends one SIGINT (Ctrl-C) at the first event at or after ``step`` (a second
+    one would stop the run at once, unsaved)."""
+    sent = []
+
+    def callback(info):
+        if info.step >= step and not sent:
+            sent.append(info.step)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    return callback
+
+
+def test_an_interrupted_extension_keeps_the_finished_model_and_is_evaluable_at_the_interruption(finished, tmp_path):
+    run = _copy(finished, tmp_path / "r")
+    old_ckpt, old_summary = (run / "checkpoint.pt").read_bytes(), (run / "summary.json").read_bytes()
+    with pytest.raises(KeyboardInterrupt):
+        qbins.resume(run, steps=1000, callbacks=[_interrupt_at(450)])
+    # the extension is unfinished: summary.json is gone (so studies and --resume continue it), the
+    # finished run's model and summary are kept beside its newer resume point
+    assert not (run / "summary.json").exists()
+    assert (run / "checkpoint.pt").read_bytes() == old_ckpt
+    assert (run / "previous_summary.json").read_bytes() == old_summary
+    loaded = qbins.load(run)
+    at = loaded.summary["total_steps"]
+    assert not loaded.finished and 450 <= at < 1000 and "unfinished at step" in repr(loaded)
+    old = torch.load(run / "checkpoint.pt", weights_only=True)["state_dict"]
+    new = loaded.agent.state_dict()
+    assert any(not torch.equal(old[k], new[k]) for k in old)  # the policy at the interruption, not the old one
+    assert loaded.evaluate(episodes=1).shape == (1,)
+    # continuing it finishes the extension: its own model and summary replace the kept ones
+    done = qbins.resume(run)
+    assert done.summary["total_steps"] == 1000 and not (run / "previous_summary.json").exists()
+    assert (run / "checkpoint.pt").read_bytes() != old_ckpt and qbins.load(run).finished
+
+
+def test_an_interrupted_run_is_evaluable_from_the_cli_and_says_it_is_unfinished(tmp_path, capsys):
+    out = tmp_path / "r"
+    with pytest.raises(KeyboardInterrupt):
+        qbins.train("ce", "Pendulum-v1", steps=2000, out=out, progress=False, callbacks=[_interrupt_at(350)], **BASE)
+    assert not (out / "checkpoint.pt").exists() and (out / "resume.pt").is_file()
+    capsys.readouterr()
+    assert main(["evaluate", str(out), "--episodes", "2"]) == 0
+    captured = capsys.readouterr()
+    assert "is unfinished: evaluating its policy at step" in captured.err
+    result = io.read_json(out / "evaluation.json")
+    assert result["unfinished"] is True and result["step"] >= 350 and len(result["returns"]) == 2
+    run = qbins.load(out)
+    assert np.array_equal(run.evaluate(episodes=2), np.asarray(result["returns"]))
+
+
+def test_a_run_with_no_policy_yet_is_refused_in_one_line(tmp_path):
+    (tmp_path / "r").mkdir()
+    io.write_json(tmp_path / "r" / "config.json", qbins.make_config("ce").to_dict())
+    with pytest.raises(QbinsError, match="neither checkpoint.pt nor resume.pt"):
+        qbins.load(tmp_path / "r")
+
+
+@pytest.mark.parametrize(
+    "extra, named",
+    [
+        (["--set", "gamma=0.9"], "--set gamma=0.9"),
+        (["--agent", "sac"], "--agent sac"),
+        (["--env", "MountainCarContinuous-v0"], "--env MountainCarContinuous-v0"),
+        (["--seed", "7"], "--seed 7"),
+        (["--out", "elsewhere"], "--out elsewhere"),
+        (["--no-compile", "--force"], "--no-compile, --force"),
+    ],
+)
+def test_resume_refuses_every_flag_it_would_ignore(finished, tmp_path, capsys, extra, named):
+    run = _copy(finished, tmp_path / "r")
+    before = _files(run)
+    assert main(["train", "--resume", str(run), "--steps", "600", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and named in err and "only --steps may change" in err
+    assert _files(run) == before
