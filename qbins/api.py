@@ -114,34 +114,56 @@ def env_id(env: EnvLike) -> str:
         instance = env
         spec = instance.spec
         registered = gym.registry.get(spec.id) if spec is not None else None
-        if registered is not None and not spec.additional_wrappers and spec.kwargs == registered.kwargs:
+        if registered is not None and _same_training_env(spec, registered):
             return spec.id  # gym.make(id) as it came: its task preset applies
-        if spec is not None:
+        name = "".join(c if c.isalnum() else "_" for c in type(instance.unwrapped).__name__)
+        remade = _register_spec(spec, name) if spec is not None else None
+        if remade is not None:
+            return remade
+        try:
+            copy.deepcopy(instance)
+        except Exception as e:
+            raise QbinsError(
+                f"env {type(instance).__name__} cannot be made again (no spec it can be made from, and a deep copy "
+                f"fails: {type(e).__name__}): qbins needs fresh envs for evaluation; pass a zero-argument factory "
+                f"such as lambda: {type(instance).__name__}(...)"
+            ) from None
 
-            def factory(**kwargs):
-                return gym.make(spec, **kwargs)
-        else:
-            try:
-                copy.deepcopy(instance)
-            except Exception as e:
-                raise QbinsError(
-                    f"env {type(instance).__name__} cannot be made again (no spec, and a deep copy fails: "
-                    f"{type(e).__name__}): qbins needs fresh envs for evaluation; pass a zero-argument factory "
-                    f"such as lambda: {type(instance).__name__}(...)"
-                ) from None
+        def factory(**kwargs):
+            return copy.deepcopy(instance)
 
-            def factory(**kwargs):
-                return copy.deepcopy(instance)
-
-        name = type(instance.unwrapped).__name__
     elif callable(env):
         factory, name = (lambda **kwargs: env()), getattr(env, "__name__", "Env").strip("<>") or "Env"
     else:
         raise QbinsError(f"env {env!r} is invalid: expected a Gymnasium id, module:EnvId, a gymnasium.Env or a factory")
-    name = "".join(c if c.isalnum() else "_" for c in name)
-    n = sum(1 for k in gym.registry if k.startswith(f"qbins-user/{name}"))
-    new_id = f"qbins-user/{name}{n}-v0"
+    new_id = _user_id("".join(c if c.isalnum() else "_" for c in name))
     gym.register(id=new_id, entry_point=factory)
+    return new_id
+
+
+def _same_training_env(spec, registered) -> bool:
+    """Whether an instance's spec makes the env its registered id makes, in everything that changes
+    training: the entry point, the time limit, the kwargs and the wrappers."""
+    keys = ("entry_point", "max_episode_steps", "kwargs")
+    return all(getattr(spec, k) == getattr(registered, k) for k in keys) and not spec.additional_wrappers
+
+
+def _user_id(name: str) -> str:
+    return f"qbins-user/{name}{sum(1 for k in gym.registry if k.startswith(f'qbins-user/{name}'))}-v0"
+
+
+def _register_spec(spec, name: str) -> str | None:
+    """Register an instance's spec under a new id (its time limit, kwargs and wrappers, so that
+    ``gym.make`` remakes it and ``gamma=auto`` reads its own time limit); None where it cannot be
+    made from its spec (e.g. a wrapper whose arguments the spec does not record)."""
+    new_id = _user_id(name)
+    keep = ("entry_point", "max_episode_steps", "kwargs", "additional_wrappers", "order_enforce", "disable_env_checker")
+    gym.register(id=new_id, **{k: getattr(spec, k) for k in keep})
+    try:
+        gym.make(new_id).close()
+    except Exception:
+        del gym.registry[new_id]
+        return None
     return new_id
 
 

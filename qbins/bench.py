@@ -137,7 +137,7 @@ def default_compile(agent_name: str, env: str = ENV, **overrides) -> bool:
     from qbins.fastpath import decide_compile
 
     cfg = qbins.make_config(agent_name, env, **{k: v for k, v in overrides.items() if k != "population"})
-    return decide_compile(cfg.compile, cfg.device, cfg.steps - cfg.warmup_steps)[0]
+    return decide_compile(cfg.compile, cfg.device, cfg.steps - cfg.warmup_steps, None, cfg.updates_per_step)[0]
 
 
 def qbins_env_rate(agent_name: str, warmup: int, steps: int, population: int = 1, env: str = ENV, **overrides) -> float:

@@ -114,15 +114,15 @@ def record(key: str, summary: dict[str, Any], learn_steps: int) -> None:
         return
 
 
-def decide_from_costs(updates: int, costs: dict[str, float]) -> tuple[bool, str] | None:
-    """Compile iff the recorded saving over ``updates`` exceeds the recorded compile time; None when
-    this setup's eager and compiled speeds are not both recorded yet."""
+def decide_from_costs(learn_steps: int, costs: dict[str, float]) -> tuple[bool, str] | None:
+    """Compile iff the recorded saving per learning step over ``learn_steps`` exceeds the recorded
+    compile time; None when this setup's eager and compiled speeds are not both recorded yet."""
     if not {"eager_step_s", "compiled_step_s", "compile_s"} <= costs.keys():
         return None
     saved_per_step = costs["eager_step_s"] - costs["compiled_step_s"]
-    saved, cost = updates * saved_per_step, costs["compile_s"]
+    saved, cost = learn_steps * saved_per_step, costs["compile_s"]
     why = (
-        f"{updates:,} updates x {1e3 * saved_per_step:.2f} ms saved per step = {saved:.1f} s against "
+        f"{learn_steps:,} learning steps x {1e3 * saved_per_step:.2f} ms saved per step = {saved:.1f} s against "
         f"{cost:.1f} s compiling (this machine's earlier runs of this setup)"
     )
     return (True, f"compile=auto: {why}") if saved > cost else (False, f"eager update: {why}")

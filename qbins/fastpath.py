@@ -69,33 +69,40 @@ def use_inductor_cache() -> Path:
 
 
 def decide_compile(
-    compile: bool | str, device: str, updates: int, costs: dict[str, float] | None = None
+    compile: bool | str,
+    device: str,
+    learn_steps: int,
+    costs: dict[str, float] | None = None,
+    updates_per_step: int = 1,
 ) -> tuple[bool, str]:
-    """``compile`` resolved for a run making ``updates`` gradient updates: (use it, why).
+    """``compile`` resolved for a run of ``learn_steps`` learning steps (env steps after the warm-up)
+    of ``updates_per_step`` gradient updates each: (use it, why).
 
     ``auto`` decides from ``costs``, this machine's recorded seconds per learning step eager and
     compiled and seconds of compiling for the run's setup (``qbins.compile_costs``), when both speeds
     are known; otherwise it compiles from ``COMPILE_MIN_UPDATES`` updates. A run that compiles uses
     the cache of earlier runs' compiled updates (``use_inductor_cache``)."""
-    use, why = _decide_compile(compile, device, updates, costs or {})
+    use, why = _decide_compile(compile, device, learn_steps, costs or {}, updates_per_step)
     if use:
         use_inductor_cache()
     return use, why
 
 
-def _decide_compile(compile: bool | str, device: str, updates: int, costs: dict[str, float]) -> tuple[bool, str]:
+def _decide_compile(compile, device: str, learn_steps: int, costs: dict[str, float], ups: int) -> tuple[bool, str]:
     if compile is True:
         return True, "compile=true"
     if compile is False:
         return False, "compile=false"
-    decision = decide_from_costs(updates, costs)
+    decision = decide_from_costs(learn_steps, costs)  # the costs are per learning step of this setup
     if decision is None:  # this setup's costs not measured both ways yet: the fixed rule
+        updates = learn_steps * ups
+        n = f"{updates} updates" + (f" ({learn_steps} learning steps x {ups})" if ups != 1 else "")
         if updates < COMPILE_MIN_UPDATES:
             return False, (
-                f"{updates} updates are too few to repay compiling (auto compiles from {COMPILE_MIN_UPDATES} "
+                f"{n} are too few to repay compiling (auto compiles from {COMPILE_MIN_UPDATES} "
                 "until this machine has run the setup both eager and compiled)"
             )
-        decision = True, f"compile=auto: {updates} updates repay compiling"
+        decision = True, f"compile=auto: {n} repay compiling"
     problem = compiler_problem(device) if decision[0] else None
     return (False, problem) if problem is not None else decision
 

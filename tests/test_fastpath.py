@@ -35,6 +35,10 @@ def test_decide_compile_rules(monkeypatch):
     assert not use and f"{n - 1} updates are too few" in why
     monkeypatch.setattr(fastpath, "compiler_problem", lambda device: None)
     assert fastpath.decide_compile("auto", "cpu", n)[0]
+    # updates, not env steps: 700 learning steps at 2 updates per step make 1,400 updates
+    use, why = fastpath.decide_compile("auto", "cpu", 700, None, 2)
+    assert not use and "1400 updates (700 learning steps x 2) are too few" in why
+    assert fastpath.decide_compile("auto", "cpu", n // 2, None, 2)[0]  # n updates at half the steps
     monkeypatch.setattr(fastpath, "compiler_problem", lambda device: "no C++ compiler")
     assert fastpath.decide_compile("auto", "cpu", 10 * n) == (False, "no C++ compiler")
 
@@ -44,7 +48,7 @@ def test_auto_decides_from_recorded_costs_when_both_speeds_are_known(monkeypatch
     monkeypatch.setattr(fastpath, "compiler_problem", lambda device: None)
     costs = {"eager_step_s": 0.004, "compiled_step_s": 0.0025, "compile_s": 2.0}
     use, why = fastpath.decide_compile("auto", "cpu", 2_000, costs)
-    assert use and "2,000 updates x 1.50 ms saved per step = 3.0 s against 2.0 s compiling" in why
+    assert use and "2,000 learning steps x 1.50 ms saved per step = 3.0 s against 2.0 s compiling" in why
     use, why = fastpath.decide_compile("auto", "cpu", 1_000, costs)  # 1.5 s saved < 2 s: eager, though long enough
     assert not use and "1.5 s against 2.0 s" in why
     slower = {**costs, "compiled_step_s": 0.005}  # compiling does not pay here at any length

@@ -142,3 +142,45 @@ def test_resume_refuses_every_flag_it_would_ignore(finished, tmp_path, capsys, e
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and named in err and "only --steps may change" in err
     assert _files(run) == before
+
+
+def test_an_env_instance_with_its_own_time_limit_is_used_as_given():
+    import gymnasium as gym
+
+    from qbins.envs import make_env
+
+    cfg = qbins.make_config("sac", gym.make("Pendulum-v1", max_episode_steps=50), gamma="auto")
+    assert cfg.env != "Pendulum-v1" and cfg.gamma == pytest.approx(0.95)  # clip((50/5 - 1) / (50/5)) = 0.9 -> 0.95
+    env = make_env(cfg.env)
+    env.reset(seed=0)
+    steps = 1
+    while not any(env.step(env.action_space.sample())[2:4]):
+        steps += 1
+    assert steps == 50
+    # equal in everything that changes training: the registered id, its preset applies
+    assert qbins.make_config("sac", gym.make("Pendulum-v1", max_episode_steps=200)).env == "Pendulum-v1"
+    assert qbins.make_config("sac", gym.make("Pendulum-v1")).env == "Pendulum-v1"
+    assert qbins.make_config("sac", gym.make("Pendulum-v1", g=9.0)).env != "Pendulum-v1"
+
+
+@pytest.mark.parametrize("agent", ["sac", "td3", "ctd4"])
+def test_lower_bound_vmin_is_divided_by_the_reward_scale_as_the_rewards_are(agent):
+    from qbins.agents import build_agent
+    from tests.test_agents import batch
+
+    cfg = qbins.make_config(agent, "Pendulum-v1", reward_scale="auto", lower_bound="vmin", v_min=-50.0, hidden=(8,))
+    a = build_agent(cfg, 3, 1)
+    b = a.prepare(batch(seed=0))
+    a.value_scale.fill_(1132.0)
+    assert torch.allclose(a.lower_bound(b), torch.full_like(b.reward, -50.0 / 1132.0))
+    plain = build_agent(qbins.make_config(agent, "Pendulum-v1", lower_bound="vmin", v_min=-50.0, hidden=(8,)), 3, 1)
+    assert torch.equal(plain.lower_bound(b), torch.full_like(b.reward, -50.0))  # unscaled: in task units
+
+
+def test_lower_bound_vmin_of_a_scaled_categorical_critic_is_its_lowest_atom():
+    from qbins.agents import build_agent
+    from tests.test_agents import batch
+
+    a = build_agent(qbins.make_config("sac_ce", "Pendulum-v1", support="scaled", lower_bound="vmin", hidden=(8,)), 3, 1)
+    a.value_scale.fill_(1132.0)
+    assert torch.equal(a.lower_bound(batch(seed=0)), torch.full((batch(seed=0).reward.shape[0],), -5.0))

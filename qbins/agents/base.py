@@ -80,9 +80,14 @@ class Agent(nn.Module):
         self.critic_target.load_state_dict(self.critic.state_dict())
 
     def lower_bound(self, batch: Batch) -> Tensor | None:
-        """The TD target's lower bound for ``batch`` ('vmin': a categorical critic's lowest atom)."""
+        """The TD target's lower bound for ``batch``, in the networks' units ('vmin': a categorical
+        critic's lowest atom; for other critics ``v_min``, given in task units, divided by the reward
+        scale of the moment as the rewards are)."""
         atoms = getattr(self.critic_target, "atoms", None)
-        return lower_bound_tensor(self.cfg, batch, None if atoms is None else atoms[0])
+        bound = lower_bound_tensor(self.cfg, batch, None if atoms is None else atoms[0])
+        if atoms is None and self.reward_scaler is not None and self.cfg.lower_bound == "vmin":
+            bound = bound / self.value_scale
+        return bound
 
     # --- observation normalisation and reward scale ---------------------------------------------
     def observe(self, obs) -> None:

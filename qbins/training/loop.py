@@ -173,9 +173,8 @@ def _choose_compile(members: list[Member], cfg: Config) -> tuple[tuple, bool, st
         compiled, compile_reason = first.state.compiled, first.state.compile_reason
     else:
         costs = compile_costs.known_costs(cost_key) if cfg.compile == "auto" else {}
-        compiled, compile_reason = decide_compile(
-            cfg.compile, cfg.device, first.bound - min(cfg.warmup_steps, first.bound), costs
-        )
+        learn_steps = first.bound - min(cfg.warmup_steps, first.bound)
+        compiled, compile_reason = decide_compile(cfg.compile, cfg.device, learn_steps, costs, cfg.updates_per_step)
     for m in members:
         m.state.compiled, m.state.compile_reason = compiled, compile_reason
         if m.state.precision is not None:
