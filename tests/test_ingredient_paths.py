@@ -1,0 +1,92 @@
+"""The paths of the cheap ingredients that a count alone cannot check: each test here fails for a
+mutant that the rest of the suite lets through (docs/testing.md, "Mutation testing")."""
+
+import numpy as np
+import pytest
+import torch
+
+import qbins
+from qbins.agents import build_agent
+from qbins.buffer import ReplayBuffer
+from qbins.normalise import RewardScaler
+from qbins.training.episodes import Episode, updates
+
+SMALL = dict(hidden=(16, 16), batch_size=8, warmup_steps=50, threads=1, compile=False)
+
+
+class _Recorder:
+    """Stands for an agent: records the observations of every batch it is updated on."""
+
+    def __init__(self):
+        self.batches = []
+
+    def update(self, batch):
+        self.batches.append(batch.obs.clone())
+        return {}
+
+
+def _filled_buffer(n=200, obs_dim=3):
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(n, obs_dim, 1, 0.99, "cpu")
+    for i in range(n):
+        buf.add(rng.normal(size=obs_dim), rng.uniform(-1, 1, size=1), float(i), rng.normal(size=obs_dim), False)
+    return buf
+
+
+def test_each_of_the_updates_of_one_step_gets_its_own_batch():
+    cfg = qbins.make_config("sac", "Pendulum-v1", updates_per_step=3, **SMALL)
+    agent, buf = _Recorder(), _filled_buffer()
+    updates(cfg, agent, buf, torch.Generator().manual_seed(0), step=100, episode=Episode(0.0))
+    assert len(agent.batches) == 3
+    assert not any(torch.equal(a, b) for i, a in enumerate(agent.batches) for b in agent.batches[i + 1 :])
+
+
+def test_a_population_draws_a_batch_per_update(monkeypatch):
+    """Two seeds at 2 updates per step: every update of every seed samples afresh."""
+    calls = []
+    original = ReplayBuffer.sample
+
+    def sample(self, *a, **k):
+        calls.append(id(self))
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(ReplayBuffer, "sample", sample)
+    sets = dict(SMALL, steps=60, eval_every=0, test_episodes=0, q_episodes=0, updates_per_step=2)
+    qbins.train_population("sac", "Pendulum-v1", seeds=(1, 2), progress=False, **sets)
+    assert len(calls) == 2 * 2 * (60 - 50)  # seeds x updates x learning steps
+    assert len(set(calls)) == 2
+
+
+def test_the_observation_normaliser_sees_training_observations_only():
+    """Periodic evaluations, the final test and the Q-accuracy episodes never feed it: after a run its
+    count is the number of observations acted on in training, one per env step."""
+    sets = dict(SMALL, steps=300, eval_every=100, eval_episodes=2, test_episodes=2, q_episodes=1, obs_norm=True)
+    run = qbins.train("sac", "Pendulum-v1", progress=False, **sets)
+    assert run.agent.obs_normaliser.stats.count == 300
+
+
+def test_policy_q_normalises_observations_as_the_networks_see_them():
+    torch.manual_seed(0)
+    agent = build_agent(qbins.make_config("sac_ce", "Pendulum-v1", obs_norm=True, support="scaled", **SMALL), 3, 1)
+    for x in np.random.default_rng(1).normal(5.0, 2.0, size=(500, 3)):
+        agent.observe(x)
+    mean, std = agent.obs_normaliser.mean_std()
+    obs = torch.randn(16, 3) * 2 + 5
+    x = (obs - torch.as_tensor(mean, dtype=torch.float32)) / torch.as_tensor(std, dtype=torch.float32)
+    with torch.no_grad():
+        want = agent.critic.q_value(x, agent.actor(x)) * agent.value_scale
+        raw = agent.critic.q_value(obs, agent.actor(obs)) * agent.value_scale
+    q, _ = agent.policy_q(obs)
+    assert torch.allclose(q, want, atol=1e-6) and not torch.allclose(q, raw, atol=1e-6)
+
+
+def test_the_reward_scale_discounts_with_the_runs_gamma():
+    cfg = qbins.make_config("sac_ce", "Hopper-v4", support="scaled", gamma="auto", hidden=(8,))
+    agent = build_agent(cfg, 11, 3)
+    assert cfg.gamma == pytest.approx(0.995) and agent.reward_scaler.gamma == cfg.gamma
+    scaler = RewardScaler(0.5, 5.0)
+    for r in (1.0, 1.0, 1.0):
+        scaler.update(r, False)
+    assert scaler.g == pytest.approx(1.75)  # 1, 1 + 0.5, 1 + 0.75
+    g = np.array([1.0, 1.5, 1.75])
+    assert scaler.scale == pytest.approx(max(g.std(), 1.75 / 5.0), rel=1e-6)
