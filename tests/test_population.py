@@ -277,3 +277,46 @@ def test_a_population_with_ragged_episodes_checkpoints_on_time_and_resumes_bit_i
     train_population(cfgs, [tmp_path / "r1", tmp_path / "r2"], progress=False, resume=True)
     assert_same_run(tmp_path / "u1", tmp_path / "r1")
     assert_same_run(tmp_path / "u2", tmp_path / "r2")
+
+
+def test_a_rerun_keeps_the_populations_its_unfinished_seeds_started_in(tmp_path):
+    from qbins.study.runner import POPULATION_FILE, group_populations
+
+    specs = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=tuple(range(5, 9)), sets=TINY)
+    assert sorted(len(g) for g in group_populations(specs, 4, 2)) == [2, 2]  # the layout rule alone: regrouped
+    for s in specs:
+        (s.path(tmp_path)).mkdir(parents=True)
+        (s.path(tmp_path) / POPULATION_FILE).write_text(json.dumps({"seeds": [5, 6, 7, 8]}))
+    assert [[s.seed for s in g] for g in group_populations(specs, 4, 2, tmp_path)] == [[5, 6, 7, 8]]
+    assert [[s.seed for s in g] for g in group_populations(specs, 1, 2, tmp_path)] == [[5, 6, 7, 8]]
+    two = specs[:2]  # a population of 2 is not split into singletons for two workers
+    for s in two:
+        (s.path(tmp_path) / POPULATION_FILE).write_text(json.dumps({"seeds": [5, 6]}))
+    assert [[s.seed for s in g] for g in group_populations(two, 2, 2, tmp_path)] == [[5, 6]]
+
+
+def test_an_interrupted_study_population_resumes_as_it_ran(tmp_path, monkeypatch):
+    """Seeds 1-2 trained as one population, interrupted at step 450, rerun with two workers (which
+    alone would make them two single-seed runs): each seed ends as in the uninterrupted study."""
+    import qbins.training.loop as loop
+    from qbins.study.executors import run_population
+
+    sets = dict(TINY, checkpoint_every=200)
+    specs = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1, 2), sets=sets)
+    whole = run_study(specs, tmp_path / "u", workers=1, population=2, progress=False)
+    assert not whole.failed
+    real = loop._update_step
+
+    def interrupt(active, members, population):
+        if active[0].state.step == 450:
+            raise KeyboardInterrupt
+        real(active, members, population)
+
+    monkeypatch.setattr(loop, "_update_step", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run_population(specs, str(tmp_path / "r"))
+    monkeypatch.setattr(loop, "_update_step", real)
+    again = run_study(specs, tmp_path / "r", workers=2, population=2, progress=False)
+    assert not again.failed and all(r.get("resumed") for r in again.rows)
+    for s in specs:
+        assert_same_run(s.path(tmp_path / "u"), s.path(tmp_path / "r"))

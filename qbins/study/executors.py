@@ -19,7 +19,7 @@ from typing import Any
 from qbins import io
 from qbins.errors import QbinsError
 from qbins.study.grid import RunSpec
-from qbins.study.settings import config_difference, effective_config, is_done, stored_config
+from qbins.study.settings import POPULATION_FILE, config_difference, effective_config, is_done, stored_config
 
 
 def _failure(e: BaseException) -> str:
@@ -89,9 +89,11 @@ def run_population(specs: list[RunSpec], out: str) -> list[dict[str, Any]]:
                     if "cannot load" not in str(e) and "cannot resume" not in str(e):
                         raise
             if outcome is None:
+                seeds = {"seeds": [c.seed for c in cfgs]}
                 for p in paths:
                     if p.exists():
                         shutil.rmtree(p)  # leftover of a killed or failed run: restart from scratch
+                    io.write_json(p / POPULATION_FILE, seeds)  # a rerun trains the seeds together again
                 outcome = train_population(cfgs, paths, progress=False, wandb_group=group)
         except Exception as e:  # the whole population failed (e.g. its update): every run records it
             tb = traceback.format_exc()

@@ -30,13 +30,21 @@ from qbins.errors import QbinsError
 from qbins.study.display import Display
 from qbins.study.executors import local, ray_executor, run_one, run_population  # noqa: F401 (run_one: public)
 from qbins.study.grid import RunSpec
-from qbins.study.settings import check_settings, is_done, study_lock  # noqa: F401 (is_done: public)
+from qbins.study.settings import (  # noqa: F401 (is_done, POPULATION_FILE: public)
+    POPULATION_FILE,
+    check_settings,
+    is_done,
+    recorded_population,
+    study_lock,
+)
 from qbins.training.rundir import RESUME_FILE
 
 EXECUTORS = ("local", "ray")
 
 
-def group_populations(specs: list[RunSpec], population: int, workers: int = 1) -> list[list[RunSpec]]:
+def group_populations(
+    specs: list[RunSpec], population: int, workers: int = 1, out: str | Path | None = None
+) -> list[list[RunSpec]]:
     """Split the runs into populations of at most ``population`` seeds of one (task, label, settings).
 
     The layout never leaves a worker idle that single-seed runs would use: while there are fewer
@@ -44,12 +52,24 @@ def group_populations(specs: list[RunSpec], population: int, workers: int = 1) -
     workers: two populations of 4, one per core), down to one seed each. The populations of one
     group have one size wherever a size of at least half the largest, and at least 2, divides its
     seed count (8 seeds, ``--population 3``: four of 2, not 3 + 3 + 2), since a seed's numbers depend on its
-    population's size (matmul rounding); ``unequal_populations`` names the groups where they cannot."""
+    population's size (matmul rounding); ``unequal_populations`` names the groups where they cannot.
+
+    With ``out``, an unfinished run that a study started in a population (its ``population.json``)
+    is trained again with the unfinished seeds of that population, whatever ``population`` and
+    ``workers`` are now: so that a rerun resumes it as it ran and an interrupted study equals an
+    uninterrupted one."""
     if population < 1:
         raise QbinsError(f"--population {population} is invalid: must be a positive integer")
+    fixed: dict[tuple, list[RunSpec]] = {}
     groups: dict[tuple, list[RunSpec]] = {}
     for spec in specs:
-        groups.setdefault((spec.env, spec.label, spec.agent, spec.overrides), []).append(spec)
+        key = (spec.env, spec.label, spec.agent, spec.overrides)
+        seeds = recorded_population(spec.path(out)) if out is not None else None
+        if seeds is not None:
+            fixed.setdefault((*key, tuple(seeds)), []).append(spec)
+        else:
+            groups.setdefault(key, []).append(spec)
+    kept = list(fixed.values())
 
     def split(size: int) -> list[list[RunSpec]]:
         out = []
@@ -61,9 +81,9 @@ def group_populations(specs: list[RunSpec], population: int, workers: int = 1) -
         return out
 
     size = population
-    while size > 1 and len(split(size)) < workers:
+    while size > 1 and len(kept) + len(split(size)) < workers:
         size -= 1
-    return split(size)
+    return kept + split(size)
 
 
 def unequal_populations(tasks: list[list[RunSpec]]) -> list[str]:
@@ -207,7 +227,7 @@ def _run_locked(
             todo.append(spec)
     _write_index(out, rows, specs, previous)
     display = Display(len(specs), len(specs) - len(todo), progress)
-    tasks = group_populations(todo, population, workers)
+    tasks = group_populations(todo, population, workers, out)
     if progress is not False:
         for line in unequal_populations(tasks):
             print(f"qbins: note: {line}", file=sys.stderr, flush=True)

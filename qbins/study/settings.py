@@ -116,3 +116,17 @@ def study_lock(out: Path):
     finally:
         fcntl.flock(fh, fcntl.LOCK_UN)
         fh.close()
+
+
+POPULATION_FILE = "population.json"  # the seeds a run was started with in one population, written by the study
+
+
+def recorded_population(path: Path) -> list[int] | None:
+    """The seeds the unfinished run at ``path`` was started with (``population.json``), None where
+    none is recorded or the run is finished."""
+    try:
+        if is_done(path):
+            return None
+        return [int(s) for s in io.read_json(path / POPULATION_FILE)["seeds"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
