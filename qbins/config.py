@@ -456,7 +456,8 @@ def resolve(agent: str, env: str, overrides: dict[str, Any] | None = None) -> Co
         values.update({k: v for k, v in (("v_min", -g_max), ("v_max", g_max), ("num_atoms", 101)) if k not in user})
     if spec.critic == "categorical" and "v_min" not in PRESETS.get(values["env"], {}):
         # no hand-set support for this task: the automatic one, widened for unseen rewards (docs/agents.md, "support")
-        if not {"support", "v_min", "v_max"} & user.keys() and values.get("warmup_steps", 1) > 0:
+        chosen = {"support", "v_min", "v_max"} & (user.keys() | spec.defaults.keys())  # e.g. sac_ce_recipe's scaled
+        if not chosen and values.get("warmup_steps", 1) > 0:
             values["support"] = "auto"
             values["support_reach"] = user.get("support_reach", AUTO_REACH)
     cfg = Config.from_dict(values)

@@ -90,6 +90,26 @@ AGENTS: dict[str, AgentSpec] = {
         "categorical",
         "sac",
     ),
+    # the MuJoCo recipe under one name (docs/mujoco.md): sac_ce with returns scaled into a fixed support,
+    # observation normalisation and the discount set by the time limit; the same config as sac_ce with them
+    "sac_ce_recipe": AgentSpec(
+        "sac_ce_recipe",
+        "qbins: sac_ce with the MuJoCo recipe (support=scaled, obs_norm, gamma=auto)",
+        dict(
+            loss="ce",
+            target="hl_gauss",
+            n_critics=2,
+            twin_reduce="min",
+            critic_init="neutral",
+            layer_norm=True,
+            support="scaled",
+            obs_norm=True,
+            gamma="auto",
+            **_SAC,
+        ),  # fmt: skip
+        "categorical",
+        "sac",
+    ),
     "sac": AgentSpec("sac", "Haarnoja et al. 2018 (SAC v2)", dict(n_critics=2, **_SAC), "scalar", "sac"),
     "td3": AgentSpec("td3", "Fujimoto et al. 2018 (TD3)", dict(n_critics=2, **_DELAYED), "scalar"),
     "ctd4": AgentSpec("ctd4", "Valencia et al. 2024 (CTD4)", dict(n_critics=3, **_DELAYED), "gaussian"),

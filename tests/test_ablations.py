@@ -149,3 +149,15 @@ def test_neutral_start_is_read_by_scalar_critics_and_not_by_the_gaussian_one():
 def test_mse_compiled_update_matches_eager():
     eager, fn = pair("sac_ce", compile=False, loss="mse")
     assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
+
+
+@pytest.mark.parametrize("env", ["Hopper-v4", "HalfCheetah-v5", "Pendulum-v1", "LunarLanderContinuous-v3"])
+def test_the_recipe_agent_is_sac_ce_with_the_recipe(env):
+    """``sac_ce_recipe`` resolves to the chosen variant's config (its agent name aside) on tasks with
+    and without a hand-set support, and user settings still override it."""
+    named = resolve("sac_ce_recipe", env)
+    chosen = resolve(*RECIPE_VARIANTS[CHOSEN][:1], env, RECIPE_VARIANTS[CHOSEN][1])
+    assert named.replace(agent="sac_ce") == chosen
+    assert named.support == "scaled" and named.num_atoms == 101 and named.obs_norm and named.init_alpha == 0.01
+    assert resolve("sac_ce_recipe", env, {"gamma": 0.9}).gamma == 0.9
+    assert resolve("sac_ce", env).replace(agent="sac_ce_recipe") != named  # sac_ce keeps its own meaning

@@ -91,6 +91,7 @@ def test_pendulum_parameter_counts():
         "hlgauss": 80_179,
         "ce_plus": 2 * 80_179 + 2 * 2 * (256 + 256),  # twin critics, each with two LayerNorms (scale, shift)
         "sac_ce": 2 * 80_179 + 2 * 2 * (256 + 256),  # the same critic as ce_plus
+        "sac_ce_recipe": 2 * (80_179 + 50 * 257) + 2 * 2 * (256 + 256),  # sac_ce's, with 101 atoms (support=scaled)
     }
     assert build_agent(qbins.make_config("ce", "Pendulum-v1"), OBS, ACT).params_actor() == 1_024 + 65_792 + 257
 

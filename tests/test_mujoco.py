@@ -25,11 +25,19 @@ TINY = dict(
 def test_presets_resolve_for_every_mujoco_id(env):
     for agent in AGENTS:
         cfg = qbins.make_config(agent, env)
-        assert (cfg.steps, cfg.warmup_steps, cfg.batch_size, cfg.gamma, cfg.tau) == (1_000_000, 5_000, 256, 0.99, 0.005)
-        own = AGENTS[agent].defaults  # an agent's own settings beat the preset (ctd4_authors' lrs)
+        own = AGENTS[agent].defaults  # an agent's own settings beat the preset (ctd4_authors' lrs, the recipe's)
+        gamma = 0.995 if own.get("gamma") == "auto" else 0.99  # auto: the 1,000-step time limit's
+        assert (cfg.steps, cfg.warmup_steps, cfg.batch_size, cfg.gamma, cfg.tau) == (
+            1_000_000,
+            5_000,
+            256,
+            gamma,
+            0.005,
+        )
         assert (cfg.actor_lr, cfg.critic_lr) == (own.get("actor_lr", 3e-4), own.get("critic_lr", 3e-4))
         categorical = AGENTS[agent].critic == "categorical"
-        assert (cfg.support, cfg.support_reach) == (("auto", 4.0) if categorical else ("fixed", 0.0))
+        support = (own["support"], 0.0) if "support" in own else (("auto", 4.0) if categorical else ("fixed", 0.0))
+        assert (cfg.support, cfg.support_reach) == support
     assert "v_min" not in PRESETS[env]  # no hand-set support
 
 
@@ -48,7 +56,10 @@ def test_every_agent_trains_on_every_mujoco_task(agent, env):
     assert run.summary["total_steps"] == 300 and run.summary["update_steps"] == 200
     if AGENTS[agent].critic == "categorical":  # the support was set from the warm-up, in the task's units
         lo, hi = (float(v) for v in run.agent.critic.atoms[[0, -1]])
-        assert lo < 0 < hi and hi - lo > 10
+        if run.config.support == "scaled":  # fixed in scaled units
+            assert (lo, hi) == (-5.0, 5.0)
+        else:
+            assert lo < 0 < hi and hi - lo > 10
 
 
 def test_without_mujoco_a_mujoco_id_is_one_line(monkeypatch):
