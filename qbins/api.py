@@ -22,7 +22,7 @@ import numpy as np
 
 from qbins import io
 from qbins.agents import Agent, build_agent
-from qbins.config import Config, load_config, resolve
+from qbins.config import Config, load_config, resolve, whole_number
 from qbins.envs import announce_import, make_env
 from qbins.errors import QbinsError
 from qbins.evaluation import evaluate_agent
@@ -89,8 +89,10 @@ class Run:
     def evaluate(self, episodes: int = 100, seed: int | None = None, env: EnvLike | None = None) -> np.ndarray:
         """Returns of ``episodes`` deterministic test episodes (on ``env`` if given: an id, an instance
         or a factory, e.g. for a run trained on a factory, loaded in another process)."""
-        if episodes <= 0:
-            raise QbinsError(f"episodes={episodes} is invalid: must be a positive integer")
+        n = whole_number(episodes)
+        if n is None or n <= 0:
+            raise QbinsError(f"episodes={episodes!r} is invalid: must be a positive whole number (e.g. 100 or 1e2)")
+        episodes = n
         seed = self.config.seed + TEST_SEED_OFFSET if seed is None else seed
         return evaluate_agent(self.agent, self._env_id(env), episodes, seed)
 
@@ -226,13 +228,14 @@ def train_population(
 
 def resume(
     run_dir: str | Path,
-    progress: bool | None = False,
+    progress: bool | None = True,
     *,
     steps: int | None = None,
     callbacks: Sequence[Callable] = (),
 ) -> Run:
     """Continue a killed run from its last checkpoint (``run_dir/resume.pt``); the finished run is
-    bit-identical to one that was never interrupted (timings aside).
+    bit-identical to one that was never interrupted (timings aside). Shows the progress line as
+    ``train`` does unless ``progress=False``.
 
     ``steps``: a new step budget. A finished run (one that kept its ``resume.pt``, ``keep_resume``)
     is extended to ``steps`` in all with its replay buffer, optimisers, RNG streams and schedules,
@@ -250,9 +253,10 @@ def resume(
     cfg = load_config(str(path / "config.json"))
     announce_import(cfg.env, str(path / "config.json"))
     if steps is not None:
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-            raise QbinsError(f"steps={steps!r} is invalid: give a positive integer step budget")
-        steps = int(steps)
+        n = whole_number(steps)
+        if n is None or n < 1:
+            raise QbinsError(f"steps={steps!r} is invalid: give a positive integer step budget (e.g. 40000 or 4e4)")
+        steps = n
     if (path / "summary.json").is_file():
         done = int(io.read_json(path / "summary.json").get("total_steps", cfg.steps))
         if steps is None:

@@ -11,7 +11,7 @@ import time
 import warnings
 from pathlib import Path
 
-from qbins.config import steps_arg
+from qbins.config import count_arg, steps_arg
 from qbins.errors import QbinsError
 
 
@@ -327,7 +327,7 @@ def _add_train(sub) -> None:
 def _add_evaluate(sub) -> None:
     e = sub.add_parser("evaluate", help="run deterministic test episodes of a trained run")
     e.add_argument("run_dir")
-    e.add_argument("--episodes", type=int, default=100, help="test episodes (default: %(default)s)")
+    e.add_argument("--episodes", type=count_arg("episodes"), default=100, help="test episodes (default: %(default)s)")
     e.add_argument(
         "--seed", type=int, default=None, help="seed of the first test episode (default: the run's own test seeds)"
     )

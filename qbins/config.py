@@ -222,11 +222,13 @@ def _hints() -> dict[str, Any]:
     return typing.get_type_hints(Config)
 
 
-def _type_name(t: Any) -> str:
+def _type_name(t: Any, key: str = "") -> str:
+    if key == "gamma":
+        return "a number, 0 < gamma <= 1, or auto (set from the task's time limit)"
     if get_origin(t) is Literal:
         return "one of " + ", ".join(get_args(t))
     if t == tuple[int, ...]:
-        return "a list of integers"
+        return "a list of integers, e.g. 256,256 (--set hidden=256,256; in Python hidden=(256, 256))"
     if t == (float | None):
         return "a number or null"
     if t == CompileMode:
@@ -252,7 +254,7 @@ def check_type(key: str, value: Any) -> Any:
     elif t is bool:
         ok = value if isinstance(value, bool) else None
     elif t is int:
-        ok = value if isinstance(value, int) and not isinstance(value, bool) else None
+        ok = whole_number(value)
     elif t is float or t == (float | None):
         if value is None and t is not float:
             return None
@@ -262,8 +264,36 @@ def check_type(key: str, value: Any) -> Any:
         if isinstance(value, list | tuple) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
             ok = tuple(value)
     if ok is None:
-        raise QbinsError(f"{key}={value!r} is invalid: expected {_type_name(t)}")
+        raise QbinsError(f"{key}={value!r} is invalid: expected {_type_name(t, key)}")
     return ok
+
+
+def whole_number(value: Any) -> int | None:
+    """``value`` as an int where it is a whole number (an int, a NumPy integer, or an int-valued float
+    such as 1e5: the rule the command line's 1e5 / 100k follow); None for anything else (bools,
+    fractions, strings: a JSON string is never coerced)."""
+    import numbers
+
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+        return int(value)
+    return None
+
+
+def count_arg(flag: str):
+    """argparse type of a count flag (``--episodes``): 100, 1e2, 1k as ``--steps`` takes them."""
+    import argparse
+
+    def parse(text: str) -> int:
+        try:
+            return parse_count(text)
+        except (ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of {flag}: e.g. 100, 1e2 or 1k") from None
+
+    return parse
 
 
 def check_device_name(device: str) -> None:
@@ -341,7 +371,7 @@ def parse_value(key: str, text: str) -> Any:
             return parse_count(text)
         return t(text)
     except (ValueError, OverflowError):
-        raise QbinsError(f"{key}={text!r} is invalid: expected {_type_name(t)}") from None
+        raise QbinsError(f"{key}={text!r} is invalid: expected {_type_name(t, key)}") from None
 
 
 _SUFFIXES = {"k": 1_000, "m": 1_000_000}

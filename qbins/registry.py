@@ -125,5 +125,9 @@ AGENTS: dict[str, AgentSpec] = {
 
 def get_agent_spec(name: str) -> AgentSpec:
     if name not in AGENTS:
-        raise QbinsError(f"unknown agent {name!r}: allowed {', '.join(AGENTS)}")
+        import difflib
+
+        close = difflib.get_close_matches(str(name).replace("-", "_"), list(AGENTS), n=2, cutoff=0.6)
+        hint = f"did you mean {' or '.join(close)}? " if close else ""
+        raise QbinsError(f"unknown agent {name!r}: {hint}allowed {', '.join(AGENTS)}")
     return AGENTS[name]

@@ -178,9 +178,21 @@ def test_the_warm_up_gives_no_eta_and_the_learning_rate_starts_after_it(monkeypa
         clock["t"] += 0.001 if step <= 50 else 1.0  # random actions 1 ms, learning steps 1 s
         bar.update(step, None)
     lines = capsys.readouterr().err.strip().splitlines()
-    assert "step 15/300 1000 steps/s (warm-up) ETA after the warm-up (it ends in 0s)" in lines[0]
+    assert "step 15/300 1000 steps/s (warm-up) ETA after the warm-up (35 random steps to go)" in lines[0]
+    assert "(warm-up) ETA after the warm-up (5 random steps to go)" in lines[2]  # each line its own count
     # step 60: the interval since 45 held 5 warm-up steps, but the rate is timed from the warm-up's end
     assert "step 60/300 1 steps/s ETA 4m00s" in lines[3], lines[3]
+
+
+def test_the_progress_line_says_when_no_evaluation_comes_before_the_end(capsys):
+    from qbins.training import recording
+
+    for eval_every, want in ((0, True), (500, True), (100, False), (None, False)):
+        bar = recording.Progress(300, "x", True, eval_every=eval_every)
+        bar.update(300, -5.0)
+        line = capsys.readouterr().err
+        assert ("last_return -5.0 (no evaluation before the end)" in line) == want, line
+        assert ("last_eval n/a" in line) != want
 
 
 def test_periodic_evaluation_seeds_never_meet_the_final_tests():

@@ -184,3 +184,29 @@ def test_lower_bound_vmin_of_a_scaled_categorical_critic_is_its_lowest_atom():
     a = build_agent(qbins.make_config("sac_ce", "Pendulum-v1", support="scaled", lower_bound="vmin", hidden=(8,)), 3, 1)
     a.value_scale.fill_(1132.0)
     assert torch.equal(a.lower_bound(batch(seed=0)), torch.full((batch(seed=0).reward.shape[0],), -5.0))
+
+
+def test_the_same_number_rules_everywhere(finished, capsys):
+    assert qbins.make_config("ce", steps=1e5, eval_every=np.int64(500)).steps == 100_000
+    for bad in (2.5, "100k", True):
+        with pytest.raises(QbinsError, match="steps=.* is invalid: expected an integer"):
+            qbins.make_config("ce", steps=bad)
+    assert main(["evaluate", str(finished), "--episodes", "2e0"]) == 0
+    assert len(io.read_json(finished / "evaluation.json")["returns"]) == 2
+    assert qbins.load(finished).evaluate(episodes=1.0).shape == (1,)
+    with pytest.raises(QbinsError, match="episodes=1.5 is invalid"):
+        qbins.load(finished).evaluate(episodes=1.5)
+    with pytest.raises(SystemExit):
+        main(["evaluate", str(finished), "--episodes", "1.5"])
+    assert "is not a whole number of episodes" in capsys.readouterr().err
+
+
+def test_mistyped_names_and_values_say_what_is_allowed():
+    with pytest.raises(QbinsError, match="unknown agent 'sac-ce': did you mean sac_ce"):
+        qbins.make_config("sac-ce")
+    with pytest.raises(QbinsError, match=r"gamma='autoo' is invalid: expected a number, .* or auto"):
+        qbins.make_config("sac", gamma="autoo")
+    from qbins.config import parse_value
+
+    with pytest.raises(QbinsError, match=r"hidden='256x256' is invalid: .* e\.g\. 256,256"):
+        parse_value("hidden", "256x256")

@@ -145,7 +145,10 @@ def _train(
     label = f"{cfg.agent}/{cfg.env}/seed{seeds}" if len(cfgs) == 1 else f"{cfg.agent}/{cfg.env}/seeds {seeds}"
     compile_s = (lambda: population.compile_time_s) if population is not None else (lambda: compile_time(first.agent))
     bound = max(m.bound for m in members)
-    bar = Progress(bound, label, progress, initial=first.state.step, warmup=cfg.warmup_steps, compile_s=compile_s)
+    bar = Progress(
+        bound, label, progress, initial=first.state.step, warmup=cfg.warmup_steps, compile_s=compile_s,
+        eval_every=cfg.eval_every,
+    )  # fmt: skip
     clock = Clock(first.state, compile_s)
     for m in members:
         _start_episode(m, clock)

@@ -56,8 +56,14 @@ class Progress:
     ETA holds. The run's speed is the summary's ``learn_steps_per_s`` (learning steps per second after
     the warm-up, evaluation and compilation excluded). ``compile_s``: the run's compile seconds so far."""
 
-    def __init__(self, total: int, label: str, enabled: bool | None, initial: int = 0, warmup: int = 0, compile_s=None):
+    def __init__(
+        self, total: int, label: str, enabled: bool | None, initial: int = 0, warmup: int = 0, compile_s=None,
+        eval_every: int | None = None,
+    ):  # fmt: skip
+        """``eval_every``: the run's evaluation period (0, or longer than ``total``: no evaluation before
+        the end, which the line says instead of n/a; None: not known)."""
         self.total, self.label, self.warmup = total, label, warmup
+        self.no_eval = eval_every is not None and (eval_every <= 0 or eval_every > total)
         self.compile_s = compile_s or (lambda: 0.0)
         self.last_compile = self.compile_s()
         self.enabled = True if enabled is None else enabled
@@ -70,9 +76,10 @@ class Progress:
 
             self.bar = tqdm(total=total, initial=initial, desc=label, unit="step", dynamic_ncols=True)
 
-    @staticmethod
-    def _returns(last_return: float | None, last_eval: float | None) -> str:
+    def _returns(self, last_return: float | None, last_eval: float | None) -> str:
         ret = "n/a" if last_return is None else f"{last_return:.1f}"
+        if last_eval is None and self.no_eval:
+            return f"last_return {ret} (no evaluation before the end)"
         ev = "n/a" if last_eval is None else f"{last_eval:.1f}"
         return f"last_return {ret} last_eval {ev}"
 
@@ -89,8 +96,9 @@ class Progress:
             rate = (step - self.last_step) / max(now - self.last_t - took, 1e-9)
             self.last_t, self.last_step, self.last_compile = now, step, compiled
             if step < self.warmup:  # random actions are far cheaper than learning: no ETA from their rate
-                left = format_duration((self.warmup - step) / rate if rate > 0 else float("nan"))
-                when = f"ETA after the warm-up (it ends in {left})"
+                left = (self.warmup - step) / rate if rate > 0 else float("nan")
+                soon = f", ~{format_duration(left)}" if left >= 1 else ""  # random steps are fast: often < 1 s
+                when = f"ETA after the warm-up ({self.warmup - step:,} random steps to go{soon})"
             elif step == self.warmup:
                 when = "ETA on the next line (learning starts)"
             else:
