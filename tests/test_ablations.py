@@ -161,3 +161,69 @@ def test_the_recipe_agent_is_sac_ce_with_the_recipe(env):
     assert named.support == "scaled" and named.num_atoms == 101 and named.obs_norm and named.init_alpha == 0.01
     assert resolve("sac_ce_recipe", env, {"gamma": 0.9}).gamma == 0.9
     assert resolve("sac_ce", env).replace(agent="sac_ce_recipe") != named  # sac_ce keeps its own meaning
+
+
+def test_the_reading_rule_by_hand():
+    from qbins.analysis.recipe import read_ablation, standing
+
+    assert (standing(0.55, 0.9), standing(0.1, 0.45), standing(0.4, 0.6)) == ("above", "below", "level")
+    up, level, down = (0.8, 0.6, 0.95), (0.5, 0.3, 0.7), (0.2, 0.05, 0.4)
+    base = {"C>M": up, "C>N": level, "N>M": level, "S>M": level, "C>S": up}
+    assert read_ablation({**base, "C>M": level}).startswith("no gap on fresh seeds")
+    assert read_ablation(base) == "inconclusive"
+    assert read_ablation({**base, "C>N": up}) == "the loss helps"
+    assert read_ablation({**base, "N>M": up}) == "the network and its start help, not the loss"
+    assert read_ablation({**base, "N>M": up, "C>N": down}) == "inconclusive"  # N ahead of C: not this reading
+    assert read_ablation({**base, "C>N": up, "N>M": up}).startswith("the loss and the network")
+    assert read_ablation({**base, "S>M": up}) == "the start helps"
+    assert read_ablation({**base, "S>M": up, "C>S": level}) == "the start explains the gap"
+    assert read_ablation({**base, "C>N": up, "S>M": up}) == "the loss helps; the start helps"
+
+
+def _runs(values: dict[str, float], seeds, tasks=("Hopper", "Walker2d")):
+    import pandas as pd
+
+    rows = [
+        dict(task=t, label=lab, seed=s, value=v + 0.01 * s + (0.001 if t == "Hopper" else 0.0))
+        for lab, v in values.items()
+        for t in tasks
+        for s in seeds
+    ]
+    return pd.DataFrame(rows)
+
+
+def test_ablation_lines_read_seeds_4_to_8_only_and_wait_for_every_run():
+    from qbins.analysis.recipe import ABLATION_LABELS as L
+    from qbins.analysis.recipe import ablation_lines
+
+    # the loss helps on seeds 4-8 (C far above N = M = S); seeds 1-3 say the opposite and must not count
+    fresh = _runs({L["C"]: 1.0, L["M"]: 0.2, L["N"]: 0.2, L["S"]: 0.2}, range(4, 9))
+    screened = _runs({L["C"]: 0.0, L["M"]: 1.0, L["N"]: 1.0, L["S"]: 1.0}, range(1, 4))
+    import pandas as pd
+
+    scores = pd.concat([fresh, screened], ignore_index=True)
+    text = "\n".join(ablation_lines(scores, scores))
+    assert "**Reading (the rule): the loss helps.**" in text and "| P(C > N) | 1.00 |" in text
+    partial = scores[~((scores.label == L["S"]) & (scores.seed == 8) & (scores.task == "Walker2d"))]
+    text = "\n".join(ablation_lines(partial, partial))
+    assert "Not yet read" in text and "S (9 of 10)" in text and "Reading" not in text
+
+
+def test_fresh_verdict_leaves_out_the_screenings_seeds():
+    from qbins.analysis.recipe import ABLATION_LABELS as L
+    from qbins.analysis.recipe import fresh_verdict_lines
+
+    tasks = ("HalfCheetah", "Hopper", "Walker2d")
+    import pandas as pd
+
+    scores = pd.concat(
+        [
+            _runs({L["C"]: 0.0, L["M"]: 1.0}, range(1, 4), tasks),  # the screening's seeds (HalfCheetah: fresh)
+            _runs({L["C"]: 1.0, L["M"]: 0.2}, range(4, 7), tasks),
+        ],
+        ignore_index=True,
+    )
+    text = "\n".join(fresh_verdict_lines(scores, scores))
+    assert "| Hopper (4-10) | 1 / 1 / " in text and "(3) |" in text  # seeds 4-6 only
+    assert "| HalfCheetah (1-10) |" in text and "(6) |" in text  # HalfCheetah was never screened
+    assert "on fresh seeds = " in text

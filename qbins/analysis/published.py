@@ -23,9 +23,12 @@ from qbins.analysis.aggregate import (  # noqa: F401 (normalise, aggregates: als
     score_matrices,
 )
 from qbins.analysis.recipe import (  # noqa: F401 (the recipe screening's rule: also read from here)
+    ABLATION_LABELS,
     SCREENING_SEEDS,
     SCREENING_TASKS,
     SELECTION_TIE,
+    ablation_lines,
+    fresh_verdict_lines,
     matched_control,
     reachable_iqm,
     recipe_candidates,
@@ -182,6 +185,10 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
     lines += chosen_lines
     if chosen is not None:
         lines += verdict_lines(ours, mats, chosen)
+        if chosen == ABLATION_LABELS["C"]:
+            lines += fresh_verdict_lines(ours, scores, chosen)
+            if (set(ABLATION_LABELS.values()) - {chosen, ABLATION_LABELS["M"]}) & set(ours.label):
+                lines += ablation_lines(ours, scores)
     for other in ("sac", "td3"):
         if "ce_plus" in mats and other in mats:
             p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])

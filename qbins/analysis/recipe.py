@@ -161,3 +161,114 @@ def verdict_lines(ours: pd.DataFrame, mats: dict[str, np.ndarray], chosen: str, 
             need = f"each needs {AGGREGATE_MIN_SEEDS} seeds on every task of the aggregate"
             lines.append(f"P({chosen} > {other}): not yet ({need}).")
     return lines
+
+
+# Why the chosen variant helps (docs/mujoco.md, "Why it helps"): the rule written before the runs.
+ABLATION_TASKS = ("Hopper", "Walker2d")
+ABLATION_SEEDS = (4, 5, 6, 7, 8)  # no run that chose the recipe
+ABLATION_LABELS = {  # role -> label
+    "C": "sac_ce_scaled_obs_gamma",
+    "M": "sac_ln_scaled_obs_gamma",
+    "N": "sac_ce_scaled_obs_gamma_mse",
+    "S": "sac_ln_scaled_obs_gamma_neutral",
+}
+# the verdict on seeds that took no part in the screening (HalfCheetah was not screened)
+FRESH_SEEDS = {"HalfCheetah": tuple(range(1, 11)), "Hopper": tuple(range(4, 11)), "Walker2d": tuple(range(4, 11))}
+
+
+def standing(lo: float, hi: float) -> str:
+    """A probability of improvement's 95% CI against a coin toss: above, below or level with 0.5."""
+    return "above" if lo > 0.5 else "below" if hi < 0.5 else "level"
+
+
+def read_ablation(p: dict[str, tuple[float, float, float]]) -> str:
+    """The reading rule on P(X > Y) with CIs, keyed "C>M", "C>N", "N>M", "S>M", "C>S" (C the chosen
+    agent, M its matched control, N the same network with MSE, S the control with a neutral start)."""
+    at = {k: standing(lo, hi) for k, (_, lo, hi) in p.items()}
+    if at["C>M"] != "above":
+        return "no gap on fresh seeds: P(C > M) is not above 0.5, so no reading below is an explanation"
+    found = []
+    if at["C>N"] == "above" and at["N>M"] == "above":
+        found.append("the loss and the network with its start each explain part of the gap")
+    elif at["C>N"] == "above":
+        found.append("the loss helps")
+    elif at["N>M"] == "above" and at["C>N"] == "level":
+        found.append("the network and its start help, not the loss")
+    if at["S>M"] == "above":
+        found.append("the start explains the gap" if at["C>S"] == "level" else "the start helps")
+    return "; ".join(found) if found else "inconclusive"
+
+
+def ablation_lines(ours: pd.DataFrame, scores: pd.DataFrame) -> list[str]:
+    """Markdown: the mechanism ablations read by their rule, on ``ABLATION_SEEDS`` of
+    ``ABLATION_TASKS`` only (``ours``: final returns; ``scores``: the same normalised); "not yet"
+    until every role has all its runs."""
+    roles = dict(ABLATION_LABELS)
+    keep = lambda d: d[d.task.isin(ABLATION_TASKS) & d.seed.isin(ABLATION_SEEDS)]  # noqa: E731
+    ours, scores = keep(ours), keep(scores)
+    lines = ["", "### Why it helps: the mechanism ablations (seeds 4-8, Hopper and Walker2d)", ""]
+    have = {r: len(scores[scores.label == lab]) for r, lab in roles.items()}
+    need = len(ABLATION_TASKS) * len(ABLATION_SEEDS)
+    lines += [
+        "| role | label | runs | " + " | ".join(ABLATION_TASKS) + " |",
+        "|---|---|---|" + "---|" * len(ABLATION_TASKS),
+    ]
+    for r, lab in roles.items():
+        runs = [ours[(ours.label == lab) & (ours.task == t)].value.to_numpy() for t in ABLATION_TASKS]
+        cells = [returns_cell(v) if v.size else "-" for v in runs]
+        lines.append(f"| {r} | `{lab}` | {have[r]} of {need} | " + " | ".join(cells) + " |")
+    missing = [f"{r} ({have[r]} of {need})" for r in roles if have[r] < need]
+    if missing:
+        return [*lines, "", f"Not yet read (the rule needs every run): {', '.join(missing)}."]
+    mats, _, _ = score_matrices(scores[scores.label.isin(roles.values())])
+    pairs = ("C>M", "C>N", "N>M", "S>M", "C>S")
+    p = {k: probability_of_improvement(mats[roles[k[0]]], mats[roles[k[2]]]) for k in pairs}
+    agg = aggregates({lab: mats[lab] for lab in roles.values()})
+    lines += ["", "| P(X > Y) | value | 95% CI | against 0.5 |", "|---|---|---|---|"]
+    lines += [
+        f"| P({k[0]} > {k[2]}) | {v:.2f} | {lo:.2f}-{hi:.2f} | {standing(lo, hi)} |" for k, (v, lo, hi) in p.items()
+    ]
+    lines += ["", *aggregate_table_lines(agg), ""]
+    for t in ABLATION_TASKS:
+        v = {r: ours[(ours.task == t) & (ours.label == lab)].value.to_numpy() for r, lab in roles.items()}
+        tests = "; ".join(f"{a} vs {b} {welch_cell(v[a], v[b])}" for a, b in ("CN", "NM", "SM", "CM"))
+        lines.append(f"{t}, Welch: {tests}.")
+    return [*lines, "", f"**Reading (the rule): {read_ablation(p)}.**"]
+
+
+def aggregate_table_lines(agg: pd.DataFrame) -> list[str]:
+    """IQM and optimality gap with their CIs, one row per label."""
+    out = ["| label | IQM | 95% CI | optimality gap | 95% CI |", "|---|---|---|---|---|"]
+    for r in agg.itertuples():
+        out.append(
+            f"| `{r.algorithm}` | {r.iqm:.3f} | [{r.iqm_lo:.3f}, {r.iqm_hi:.3f}] | {r.optimality_gap:.3f} | "
+            f"[{r.gap_lo:.3f}, {r.gap_hi:.3f}] |"
+        )
+    return out
+
+
+def fresh_verdict_lines(ours: pd.DataFrame, scores: pd.DataFrame, chosen: str = ABLATION_LABELS["C"]) -> list[str]:
+    """Markdown: the chosen variant against its matched control on seeds that took no part in the
+    screening (``FRESH_SEEDS``), per task (Welch) and aggregated (P(chosen > control))."""
+    control = ABLATION_LABELS["M"]
+    fresh = lambda d: d[[s in FRESH_SEEDS.get(t, ()) for t, s in zip(d.task, d.seed)]]  # noqa: E731
+    ours, scores = fresh(ours), fresh(scores)
+    lines = ["", f"### The verdict on fresh seeds: {chosen} against {control}", ""]
+    rows = []
+    for task in FRESH_SEEDS:
+        g = ours[ours.task == task]
+        a, b = (g[g.label == lab].value.to_numpy() for lab in (chosen, control))
+        if a.size and b.size:
+            seeds = f"{min(FRESH_SEEDS[task])}-{max(FRESH_SEEDS[task])}"
+            rows.append(f"| {task} ({seeds}) | {returns_cell(a)} | {returns_cell(b)} | {welch_cell(a, b)} |")
+    if not rows:
+        return [*lines, "Not yet: no fresh seed of both."]
+    lines += [f"| task (fresh seeds) | {chosen} | {control} | Welch |", "|---|---|---|---|", *rows, ""]
+    per = scores[scores.label.isin((chosen, control))].groupby(["label", "task"]).seed.nunique()
+    if len(per) == 2 * len(FRESH_SEEDS) and per.min() >= AGGREGATE_MIN_SEEDS:
+        mats, _, _ = score_matrices(scores[scores.label.isin((chosen, control))])
+        v, lo, hi = probability_of_improvement(mats[chosen], mats[control])
+        lines.append(f"P({chosen} > {control}) on fresh seeds = {v:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
+    else:
+        lines.append(f"P({chosen} > {control}) on fresh seeds: not yet ({AGGREGATE_MIN_SEEDS} seeds on every task).")
+    return lines
