@@ -86,6 +86,15 @@ class Run:
         env.close()
         return space.low, space.high
 
+    def export(self, out: str | Path) -> Path:
+        """Write the deterministic policy as a standalone TorchScript file (``torch.jit.load`` runs it
+        without qbins or gymnasium; ONNX where ``out`` ends in ``.onnx``), the observation normaliser
+        and the action bounds inside: float32 observations (B, obs_dim) -> actions (B, act_dim) in
+        the env's bounds, as ``predict`` gives them."""
+        from qbins.export import export_policy
+
+        return export_policy(self, out)
+
     def evaluate(self, episodes: int = 100, seed: int | None = None, env: EnvLike | None = None) -> np.ndarray:
         """Returns of ``episodes`` deterministic test episodes (on ``env`` if given: an id, an instance
         or a factory, e.g. for a run trained on a factory, loaded in another process)."""

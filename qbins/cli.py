@@ -273,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qbins", description="Classification critics for continuous-control RL.")
     p.add_argument("--version", action="version", version=f"qbins {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
-    for add in (_add_train, _add_evaluate, _add_study, _add_analysis, _add_bench):
+    for add in (_add_train, _add_evaluate, _add_export, _add_study, _add_analysis, _add_bench):
         add(sub)
     return p
 
@@ -322,6 +322,30 @@ def _add_train(sub) -> None:
     )
     t.add_argument("--config", default=None, help="start from a config.json (then --agent, --env, --set override it)")
     t.set_defaults(func=_train)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from qbins import api
+
+    run = api.load(args.run_dir, env=args.env)
+    if not run.finished:
+        print(f"qbins: {args.run_dir} is unfinished: exporting its policy at step {run.summary['total_steps']:,}",
+              file=sys.stderr)  # fmt: skip
+    path = run.export(args.out)
+    print(
+        f"policy: {path} (obs (B, {run.agent.obs_dim}) float32 -> actions (B, {run.agent.act_dim}) in the env's bounds)"
+    )
+    return 0
+
+
+def _add_export(sub) -> None:
+    e = sub.add_parser("export", help="write a run's policy as a standalone TorchScript (or ONNX) file")
+    e.add_argument("run_dir")
+    e.add_argument(
+        "--out", required=True, help="file to write: TorchScript (torch.jit.load), or ONNX for a name ending in .onnx"
+    )
+    e.add_argument("--env", default=None, help="the task, for a run trained on an env factory or instance")
+    e.set_defaults(func=_export)
 
 
 def _add_evaluate(sub) -> None:

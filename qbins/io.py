@@ -41,6 +41,11 @@ def _atomic(path: Path, write) -> None:
         raise
 
 
+def write_atomic(path, write) -> None:
+    """``write(tmp_path)`` fills a temporary file that then replaces ``path`` atomically."""
+    _atomic(Path(path), write)
+
+
 def remove_stale_temps(folder: Path) -> list[Path]:
     """Remove the ``.NAME.*.tmp`` files an atomic write killed mid-way (SIGKILL) left in ``folder``."""
     stale = sorted(Path(folder).glob(".*.tmp")) if Path(folder).is_dir() else []

@@ -210,3 +210,37 @@ def test_mistyped_names_and_values_say_what_is_allowed():
 
     with pytest.raises(QbinsError, match=r"hidden='256x256' is invalid: .* e\.g\. 256,256"):
         parse_value("hidden", "256x256")
+
+
+@pytest.mark.parametrize("agent, sets", [("sac_ce", dict(obs_norm=True, support="scaled")), ("td3", {})])
+def test_an_exported_policy_acts_as_predict_without_qbins(tmp_path, agent, sets):
+    """TorchScript with the normaliser and the action bounds inside: loaded with plain torch.jit.load
+    in a process that never imports qbins or gymnasium, its actions equal ``run.predict``'s."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "r"
+    run = qbins.train(agent, "MountainCarContinuous-v0", steps=300, out=out, progress=False, **{**BASE, **sets})
+    assert main(["export", str(out), "--out", str(tmp_path / "policy.pt")]) == 0
+    obs = (np.random.default_rng(0).normal(size=(64, 2)) * [0.5, 0.05] + [-0.5, 0.0]).astype(np.float32)
+    np.save(tmp_path / "obs.npy", obs)
+    code = (
+        "import sys, numpy as np, torch; p = torch.jit.load(sys.argv[1]); "
+        "np.save(sys.argv[3], p(torch.from_numpy(np.load(sys.argv[2]))).numpy()); "
+        "assert 'qbins' not in sys.modules and 'gymnasium' not in sys.modules"
+    )
+    args = [sys.executable, "-c", code, str(tmp_path / "policy.pt"), str(tmp_path / "obs.npy"), str(tmp_path / "a.npy")]
+    subprocess.run(args, check=True, cwd=tmp_path)
+    assert np.array_equal(np.load(tmp_path / "a.npy"), run.predict(obs))
+    low, high = np.load(tmp_path / "a.npy").min(), np.load(tmp_path / "a.npy").max()
+    assert -1.0 <= low and high <= 1.0  # MountainCar's bounds
+
+
+def test_an_onnx_policy_acts_as_predict(tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    run = qbins.train("sac_ce", "Pendulum-v1", steps=300, progress=False, **{**BASE, "obs_norm": True})
+    path = run.export(tmp_path / "policy.onnx")
+    obs = np.random.default_rng(1).normal(size=(32, 3)).astype(np.float32)
+    got = ort.InferenceSession(str(path)).run(None, {"obs": obs})[0]
+    assert np.allclose(got, run.predict(obs), atol=1e-5)
