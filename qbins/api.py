@@ -29,7 +29,7 @@ from qbins.evaluation import evaluate_agent
 from qbins.training import RESUME_FILE, TEST_SEED_OFFSET, load_into, load_torch
 from qbins.training import train as _train
 from qbins.training import train_population as _train_population
-from qbins.training.rundir import reopen_finished_run
+from qbins.training.rundir import reopen_finished_run, snapshot_path, snapshot_steps
 
 
 @dataclass
@@ -70,6 +70,8 @@ class Run:
         where = f", path={str(self.path)!r}" if self.path is not None else ""
         steps = s.get("total_steps", self.config.steps)
         done = f"{steps:,} steps" if self.finished else f"unfinished at step {steps:,} of {self.config.steps:,}"
+        if "snapshot_step" in s:
+            done = f"snapshot at step {steps:,} of {self.config.steps:,}"
         return f"Run({self.config.agent} on {self.config.env}, seed {self.config.seed}, {done}{test}{where})"
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -299,14 +301,19 @@ def resume(
     return Run(cfg, trained, summary, path)
 
 
-def load(run_dir: str | Path, env: EnvLike | None = None) -> Run:
+def load(run_dir: str | Path, env: EnvLike | None = None, step: int | None = None) -> Run:
     """Load a run directory written by ``train`` (config.json, checkpoint.pt, summary.json).
 
     ``env``: the task to act and evaluate on (an id, an instance or a factory), needed for a run
-    trained on a factory or an env instance, whose id exists only in the process that trained it."""
+    trained on a factory or an env instance, whose id exists only in the process that trained it.
+    ``step``: the policy as it was at that periodic evaluation (a run trained with
+    ``keep_snapshots=true``). A run that has not finished loads the policy of its ``resume.pt``
+    (``Run.finished`` is then False)."""
     path = Path(run_dir)
     if not path.is_dir():
         raise QbinsError(f"run directory {str(path)!r} does not exist")
+    if step is not None:
+        return _load_snapshot(path, step, env)
     finished = (path / "summary.json").is_file()
     ckpt_path = path / ("checkpoint.pt" if finished or not (path / RESUME_FILE).is_file() else RESUME_FILE)
     if not ckpt_path.is_file():
@@ -319,16 +326,34 @@ def load(run_dir: str | Path, env: EnvLike | None = None) -> Run:
         saved, ckpt = ckpt, ckpt.get("agent")
         if not isinstance(ckpt, dict) or not isinstance(saved.get("loop"), dict):
             raise QbinsError(f"cannot load {str(ckpt_path)!r}: not a valid qbins checkpoint (no agent in it)")
-    try:
-        cfg = Config.from_dict(ckpt["config"]).replace(device="cpu")
-        announce_import(cfg.env, str(ckpt_path))
-        agent = build_agent(cfg, int(ckpt["obs_dim"]), int(ckpt["act_dim"]))
-        load_into(agent, ckpt)
-    except (KeyError, TypeError, RuntimeError, ValueError) as e:
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise QbinsError(f"cannot load {str(ckpt_path)!r}: not a valid qbins checkpoint ({reason[:200]})") from None
+    cfg, agent = _agent_from(ckpt, ckpt_path)
     if finished:
         summary = io.read_json(path / "summary.json")
     else:
         summary = {"unfinished": True, "total_steps": int(saved["loop"]["step"]), "agent": cfg.agent, "env": cfg.env}
+    return Run(cfg, agent, summary, path, env_id(env) if env is not None else None)
+
+
+def _agent_from(ckpt: dict[str, Any], where: Path) -> tuple[Config, Agent]:
+    """The config and the agent a checkpoint holds, on the CPU; one QbinsError for a file that is not one."""
+    try:
+        cfg = Config.from_dict(ckpt["config"]).replace(device="cpu")
+        announce_import(cfg.env, str(where))
+        agent = build_agent(cfg, int(ckpt["obs_dim"]), int(ckpt["act_dim"]))
+        load_into(agent, ckpt)
+    except (KeyError, TypeError, RuntimeError, ValueError) as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise QbinsError(f"cannot load {str(where)!r}: not a valid qbins checkpoint ({reason[:200]})") from None
+    return cfg, agent
+
+
+def _load_snapshot(path: Path, step: Any, env: EnvLike | None) -> Run:
+    n = whole_number(step)
+    kept = snapshot_steps(path)
+    if n is None or n not in kept:
+        have = ", ".join(f"{s:,}" for s in kept) if kept else "none (train with keep_snapshots=true to keep them)"
+        raise QbinsError(f"run {str(path)!r} has no snapshot at step {step!r}: its snapshots are at {have}")
+    where = snapshot_path(path, n)
+    cfg, agent = _agent_from(load_torch(where), where)
+    summary = {"snapshot_step": n, "total_steps": n, "agent": cfg.agent, "env": cfg.env}
     return Run(cfg, agent, summary, path, env_id(env) if env is not None else None)

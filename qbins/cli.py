@@ -122,7 +122,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    run = api.load(args.run_dir, env=args.env)
+    run = api.load(args.run_dir, env=args.env, step=args.step)
     if not run.finished:
         at = run.summary["total_steps"]
         print(
@@ -136,12 +136,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         "agent": run.config.agent,
         "env": run.config.env,
         **({} if run.finished else {"unfinished": True, "step": run.summary["total_steps"]}),
+        **({"snapshot_step": args.step} if args.step is not None else {}),
         "episodes": int(returns.size),
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "returns": [float(r) for r in returns],
     }
-    io.write_json(Path(args.run_dir) / "evaluation.json", result)
+    name = "evaluation.json" if args.step is None else f"evaluation_step_{args.step}.json"
+    io.write_json(Path(args.run_dir) / name, result)
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}, indent=2))
     return 0
 
@@ -358,6 +360,11 @@ def _add_evaluate(sub) -> None:
     e.add_argument(
         "--threads", type=int, default=1, help="torch threads (default: %(default)s; one is fastest for one policy)"
     )
+    e.add_argument(
+        "--step", type=steps_arg, default=None,
+        help="evaluate the policy as it was at this periodic evaluation (a run trained with keep_snapshots=true); "
+        "writes evaluation_step_N.json",
+    )  # fmt: skip
     e.add_argument(
         "--env",
         default=None,

@@ -68,6 +68,11 @@ class Config:
         "keep resume.pt when the run finishes (networks, optimisers, replay buffer, RNG streams), so that "
         "`qbins train --resume DIR --steps N` can extend it; false deletes it (it holds the whole replay buffer)",
     )
+    keep_snapshots: bool = _f(
+        False,
+        "keep the policy at every periodic evaluation in snapshots/step_N.pt (networks and statistics, no "
+        "optimisers), so that `qbins evaluate RUN --step N` evaluates it as it was then",
+    )
     wandb: str = _f(
         "",
         'Weights & Biases project to log the run to (pip install -e ".[wandb]"): the scalars TensorBoard gets, '

@@ -244,3 +244,35 @@ def test_an_onnx_policy_acts_as_predict(tmp_path):
     obs = np.random.default_rng(1).normal(size=(32, 3)).astype(np.float32)
     got = ort.InferenceSession(str(path)).run(None, {"obs": obs})[0]
     assert np.allclose(got, run.predict(obs), atol=1e-5)
+
+
+def test_snapshots_keep_the_policy_of_each_evaluation(tmp_path, capsys):
+    out = tmp_path / "r"
+    sets = {**BASE, "eval_every": 100, "eval_episodes": 1, "keep_snapshots": True}
+    run = qbins.train("sac", "Pendulum-v1", steps=400, out=out, progress=False, **sets)
+    from qbins.training.rundir import snapshot_steps
+
+    assert snapshot_steps(out) == [100, 200, 300, 400]
+    at200 = qbins.load(out, step=200)
+    assert "snapshot at step 200" in repr(at200)
+    obs = np.random.default_rng(0).normal(size=(8, 3)).astype(np.float32)
+    assert not np.array_equal(at200.predict(obs), run.predict(obs))  # the policy then, not the final one
+    assert np.array_equal(qbins.load(out, step=400).predict(obs), run.predict(obs))  # the last evaluation's
+    # evaluated as it was then: its evaluation's return is the periodic evaluation's at that step
+    import pandas as pd
+
+    m = pd.read_csv(out / "metrics.csv")
+    periodic = m[(m.split == "eval") & (m.metric == "return_mean") & (m.step == 200)].value.item()
+    from qbins.training.episodes import eval_seed
+
+    assert at200.evaluate(episodes=1, seed=eval_seed(1, 200))[0] == pytest.approx(periodic)
+    assert main(["evaluate", str(out), "--step", "0.2k", "--episodes", "1"]) == 0
+    assert io.read_json(out / "evaluation_step_200.json")["snapshot_step"] == 200
+    with pytest.raises(QbinsError, match="no snapshot at step 250: its snapshots are at 100, 200, 300, 400"):
+        qbins.load(out, step=250)
+
+
+def test_without_keep_snapshots_no_snapshot_is_written(finished):
+    assert not (finished / "snapshots").exists()
+    with pytest.raises(QbinsError, match="none \\(train with keep_snapshots=true"):
+        qbins.load(finished, step=200)

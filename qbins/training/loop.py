@@ -34,7 +34,7 @@ from qbins.training.episodes import (
 )
 from qbins.training.members import Member, episode_state, make_member, own_rng
 from qbins.training.recording import Progress, compile_time, import_wandb, sample_load, summarise
-from qbins.training.rundir import checkpoint, load_into, write_run
+from qbins.training.rundir import checkpoint, load_into, write_run, write_snapshot
 from qbins.training.signals import Interrupted, Signals
 from qbins.training.state import Clock, load_resume, save_resume
 
@@ -379,6 +379,8 @@ def _after_step(m: Member, clock: Clock, save: bool) -> None:
     if cfg.eval_every and step % cfg.eval_every == 0:
         t0 = time.perf_counter()
         metrics = evaluate(cfg, m.agent, m.eval_env, step)
+        if cfg.keep_snapshots and m.out is not None:  # the policy evaluated here (its time counts as evaluation)
+            write_snapshot(m.out, m.agent, cfg, step)
         clock.eval_s += time.perf_counter() - t0
         m.record("eval", step, state.episode, state.train_time_s, metrics)
         m.last_eval = float(metrics["return_mean"])

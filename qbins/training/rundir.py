@@ -20,9 +20,10 @@ METRIC_COLUMNS = ["split", "step", "episode", "wall_time_s", "metric", "value"]
 
 # a finished run's summary while an extension of it is under way (summary.json's absence means unfinished)
 PREVIOUS_SUMMARY = "previous_summary.json"
+SNAPSHOTS = "snapshots"  # keep_snapshots: the policy at each periodic evaluation, snapshots/step_<N>.pt
 RUN_FILES = (
     "config.json", "summary.json", "metrics.csv", "checkpoint.pt", RESUME_FILE, "tb", "wandb", "error.json",
-    PREVIOUS_SUMMARY,
+    PREVIOUS_SUMMARY, SNAPSHOTS,
 )  # fmt: skip
 
 
@@ -86,6 +87,23 @@ def checkpoint(agent, cfg: Config) -> dict[str, Any]:
         "state_dict": own_copy(agent.state_dict()),
         "extra_state": own_copy(agent.extra_state()),
     }
+
+
+def snapshot_path(out: Path, step: int) -> Path:
+    return Path(out) / SNAPSHOTS / f"step_{step}.pt"
+
+
+def write_snapshot(out: Path, agent, cfg: Config, step: int) -> None:
+    """The policy at ``step`` (a checkpoint without the optimisers' states: all ``load`` needs to act)."""
+    ckpt = checkpoint(agent, cfg)
+    ckpt["extra_state"] = {k: v for k, v in ckpt["extra_state"].items() if not k.endswith("_opt")}
+    ckpt["step"] = step
+    io.write_torch(snapshot_path(out, step), ckpt)
+
+
+def snapshot_steps(out: Path) -> list[int]:
+    """The steps of the snapshots a run kept, in order."""
+    return sorted(int(p.stem[len("step_") :]) for p in (Path(out) / SNAPSHOTS).glob("step_*.pt"))
 
 
 def load_into(agent, ckpt: dict[str, Any]) -> None:
