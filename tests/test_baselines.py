@@ -99,7 +99,7 @@ def test_lower_bound_runs_for_every_agent(name, lower_bound):
 
 # sac learns Pendulum in 10k steps (-134 to -163 over seeds 1-5 in docs/studies/critic-ablation); td3 needs
 # more there (-392 and -326 on two of those seeds at 10k): 20k; ctd4 evaluated -154 to -203 at 15k on seeds 1-5
-# of docs/studies/paper-5seeds (-150 to -563 at 10k): 15k (this test measured -135.2, session 47)
+# of docs/studies/paper-5seeds (-150 to -563 at 10k): 15k (this test measured -135.2 on a 2-core AMD EPYC)
 LEARN_STEPS = {"sac": 10_000, "td3": 20_000, "ctd4": 15_000}
 
 

@@ -294,15 +294,15 @@ def test_the_docs_example_of_a_users_own_loop_runs():
 
 
 def test_the_readme_first_run_runs_as_written(tmp_path, monkeypatch, capsys):
-    """README's one-minute first run, with a budget of 300 steps instead of 5,000 (the calls as written)."""
+    """README's first run, with a budget of 300 steps instead of 10,000 (the calls as written)."""
     import re
     from pathlib import Path
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     [block] = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if 'out="runs/first"' in b]
-    assert "steps=5_000" in block
+    assert "steps=10_000" in block
     monkeypatch.chdir(tmp_path)
-    short = block.replace("steps=5_000", "steps=300, warmup_steps=100, batch_size=16, q_episodes=1")
+    short = block.replace("steps=10_000", "steps=300, warmup_steps=100, batch_size=16, q_episodes=1")
     namespace: dict = {}
     exec(compile(short, "README.md", "exec"), namespace)  # noqa: S102 (our own README)
     assert namespace["returns"].shape == (10,) and namespace["action"].shape == (1,)

@@ -29,7 +29,7 @@ class LoopState:
     last_return: float | None = None
     last_checkpoint: int = 0  # step of the last resume checkpoint
     train_time_s: float = 0.0  # sum of the training episodes' times
-    loop_s_before: float = 0.0  # loop seconds (no evaluation, no compilation) of earlier sessions
+    loop_s_before: float = 0.0  # loop seconds (no evaluation, no compilation) before the last resume
     compile_s_before: float = 0.0
     eval_s_before: float = 0.0
     learn_start_s: float | None = None  # loop seconds when the warm-up ended
@@ -51,7 +51,8 @@ class LoopState:
 
 
 class Clock:
-    """Loop seconds: wall time of this session less evaluation and compilation, plus earlier sessions'."""
+    """Loop seconds: wall time since this process started or resumed the run, less evaluation and
+    compilation, plus the loop seconds before it resumed."""
 
     def __init__(self, state: LoopState, compile_s):
         self.state, self.compile_s, self.t0, self.eval_s = state, compile_s, time.perf_counter(), 0.0
