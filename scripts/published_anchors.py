@@ -2,9 +2,10 @@
 """Build qbins/references/mujoco-published.{csv,json} (package data): other people's MuJoCo learning curves, with
 their provenance, for qbins's MuJoCo report to stand beside.
 
-Usage: scripts/published_anchors.py SIMBAV2_REPO TD3_REPO [OUT_DIR]
-where the two are clones of github.com/dojeon-ai/SimbaV2 and github.com/sfujim/TD3 (bare or not:
-files are read with `git show COMMIT:PATH`). Only steps <= 1M are kept.
+Usage: scripts/published_anchors.py SIMBAV2_REPO TD3_REPO [OUT_DIR] [--flashsac REPO] [--drq REPO]
+where the repositories are clones of github.com/dojeon-ai/SimbaV2, github.com/sfujim/TD3 and, optionally,
+github.com/Holiday-Robot/FlashSAC and github.com/dmksjfl/DR.Q (bare or not: files are read with
+`git show COMMIT:PATH`). Only steps <= 1M are kept.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant")
+TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid")
+TD3_TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant")  # the TD3 repository has no Humanoid curves
 MAX_STEP = 1_000_000
 
 
@@ -87,7 +89,7 @@ def simbav2(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
 
 def td3(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
     rows, seeds = [], set()
-    for task in TASKS:
+    for task in TD3_TASKS:
         for seed in range(10):
             name = "Walker2d" if task == "Walker2d" else task
             folder = "Walker" if task == "Walker2d" else task  # the repository's folder name
@@ -108,6 +110,59 @@ def td3(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
         "untrained policy",
     )
     return pd.DataFrame(rows, columns=cols), [prov]
+
+
+def long_format(repo: Path, commit: str, source: str, url: str, files) -> tuple[pd.DataFrame, list[dict]]:
+    """Curves from result files in the long format SimbaV2, FlashSAC and DR.Q share (env_name, seed,
+    metric, env_step, value), the v4 tasks' avg_return only; ``files``: (path, algorithm, protocol)."""
+    frames, prov = [], []
+    for path, algorithm, protocol in files:
+        d = pd.read_csv(io.BytesIO(_git(repo, "show", f"{commit}:{path}")))
+        d = d.assign(env_name=d.env_name.str.replace("_v4", "-v4", regex=False))  # DR.Q writes Ant_v4
+        d = d[(d.metric == "avg_return") & d.env_name.isin([f"{t}-v4" for t in TASKS]) & (d.env_step <= MAX_STEP)]
+        frames.append(
+            pd.DataFrame(
+                dict(
+                    source=source,
+                    algorithm=algorithm,
+                    task=d.env_name.str.split("-").str[0],
+                    env=d.env_name,
+                    seed=d.seed.astype(int),
+                    step=d.env_step.astype(int),
+                    value=d.value.astype(float),
+                )
+            )
+        )
+        prov.append(
+            dict(
+                source=source,
+                algorithm=algorithm,
+                repository=url,
+                path=path,
+                commit=commit,
+                seeds=int(d.seed.nunique()),
+                protocol=protocol + "; the value is the mean return of the evaluation episodes (avg_return)",
+            )
+        )
+    return pd.concat(frames), prov
+
+
+def flashsac(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
+    protocol = (
+        "FlashSAC's own results on CPU-simulated MuJoCo (1 update per env step; a 101-bin categorical critic, "
+        "residual blocks with BatchNorm, batch 512); evaluation every 100,000 env steps"
+    )
+    files = [("results/stateRL_cpusim/FlashSAC.csv", "FlashSAC", protocol)]
+    return long_format(repo, commit, "FlashSAC", "https://github.com/Holiday-Robot/FlashSAC", files)
+
+
+def drq(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
+    protocol = (
+        "DR.Q's own results (1 update per env step; scalar critic with a two-hot reward model); "
+        "evaluation every 25,000 env steps"
+    )
+    files = [("results/drq.csv", "DR.Q", protocol)]
+    return long_format(repo, commit, "DR.Q", "https://github.com/dmksjfl/DR.Q", files)
 
 
 def random_scores(episodes: int = 10) -> dict:
@@ -135,14 +190,27 @@ def random_scores(episodes: int = 10) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    simba, fujim = Path(argv[0]), Path(argv[1])
-    out = Path(argv[2]) if len(argv) > 2 else Path("qbins/references")
-    a, pa = simbav2(simba, _git(simba, "rev-parse", "HEAD").decode().strip())
-    b, pb = td3(fujim, _git(fujim, "rev-parse", "HEAD").decode().strip())
-    table = pd.concat([a, b], ignore_index=True).sort_values(["source", "algorithm", "task", "seed", "step"])
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("simbav2")
+    p.add_argument("td3")
+    p.add_argument("out", nargs="?", default="qbins/references")
+    p.add_argument("--flashsac", default=None)
+    p.add_argument("--drq", default=None)
+    args = p.parse_args(argv)
+    head = lambda repo: _git(repo, "rev-parse", "HEAD").decode().strip()  # noqa: E731
+    parts = [simbav2(Path(args.simbav2), head(Path(args.simbav2))), td3(Path(args.td3), head(Path(args.td3)))]
+    for repo, build in ((args.flashsac, flashsac), (args.drq, drq)):
+        if repo is not None:
+            parts.append(build(Path(repo), head(Path(repo))))
+    out = Path(args.out)
+    table = pd.concat([t for t, _ in parts], ignore_index=True).sort_values(
+        ["source", "algorithm", "task", "seed", "step"]
+    )
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "mujoco-published.csv", index=False)
-    meta = {"curves": [*pa, *pb], "random": random_scores()}
+    meta = {"curves": [c for _, prov in parts for c in prov], "random": random_scores()}
     (out / "mujoco-published.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(f"{len(table)} rows; {out}/mujoco-published.csv and .json")
     return 0

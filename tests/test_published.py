@@ -19,19 +19,27 @@ from qbins.study import expand
 
 def test_the_committed_reference_table_has_its_provenance():
     table, prov = published.load_published()
-    assert {p["algorithm"] for p in prov} == {"SAC", "SimbaV2 (UTD 2)", "SimbaV2 (UTD 1)", "CrossQ", "MR.Q", "TD3"}
+    assert {p["algorithm"] for p in prov} == {
+        "SAC", "SimbaV2 (UTD 2)", "SimbaV2 (UTD 1)", "CrossQ", "MR.Q", "TD3", "FlashSAC", "DR.Q"
+    }  # fmt: skip
     for p in prov:
         assert p["repository"].startswith("https://github.com/") and len(p["commit"]) == 40 and p["seeds"] >= 5
+    five = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Walker2d")
     at = published.at_step(table[table.algorithm == "SAC"], 100_000)
     assert set(at.step) == {99_996}  # SimbaV2 evaluates SAC every 16,666 steps
-    assert at.groupby("task").seed.nunique().to_dict() == {t: 10 for t in ("Ant", "HalfCheetah", "Hopper", "Walker2d")}
-    # the one-update-per-step agents, each at its own evaluation nearest 100k (the UTD study's ids normalised)
-    for algorithm, step, seeds in (("CrossQ", 100_000, 10), ("MR.Q", 100_000, 10), ("SimbaV2 (UTD 1)", 100_000, 5)):
+    assert at.groupby("task").seed.nunique().to_dict() == {t: 10 for t in five}
+    # the one-update-per-step agents, each at its evaluation nearest 100k (the UTD study's, DR.Q's ids normalised)
+    for algorithm, step, seeds in (
+        ("CrossQ", 100_000, 10), ("MR.Q", 100_000, 10), ("SimbaV2 (UTD 1)", 100_000, 5), ("FlashSAC", 100_000, 5),
+        ("DR.Q", 100_000, 10),
+    ):  # fmt: skip
         at = published.at_step(table[table.algorithm == algorithm], 100_000)
-        assert set(at.step) == {step} and set(at.env) == {
-            f"{t}-v4" for t in ("Ant", "HalfCheetah", "Hopper", "Walker2d")
-        }
+        assert set(at.step) == {step} and set(at.env) == {f"{t}-v4" for t in five}, algorithm
         assert set(at.groupby("task").seed.nunique()) == {seeds}, algorithm
+    # the values the UTD-1 comparison quotes, as the repositories' own files give them
+    means = published.at_step(table, 100_000).groupby(["algorithm", "task"]).value.mean()
+    assert round(means["FlashSAC", "HalfCheetah"]) == 9_815 and round(means["DR.Q", "Walker2d"]) == 4_151
+    assert round(means["FlashSAC", "Humanoid"]) == 6_138 and round(means["DR.Q", "Humanoid"]) == 1_102
 
 
 def _write(tmp_path, prov):
