@@ -34,7 +34,7 @@ _NOT_COST = {
     "seed", "steps", "episodes", "warmup_steps", "eval_every", "eval_episodes", "test_episodes", "q_episodes",
     "checkpoint_every", "keep_snapshots", "buffer_size", "compile", "threads", "actor_lr", "critic_lr", "alpha_lr",
     "gamma", "tau", "v_min", "v_max", "exploration_noise", "noise_clip", "hl_gauss_sigma", "critic_init_value",
-    "init_alpha", "target_entropy", "support_reach",
+    "init_alpha", "target_entropy", "target_entropy_scale", "support_reach",
 }  # fmt: skip
 
 

@@ -99,7 +99,9 @@ class Config:
     lower_bound: LowerBound = _f("none", "Q-target lower bound: none, vmin, episodic")
     exploration: Exploration = _f("gaussian", "action noise of deterministic actors: gaussian, ou")
     exploration_noise: float = _f(0.1, "std of the exploration noise, in [-1, 1] action units")
-    policy_delay: int = _f(1, "actor and target updates every N critic updates")
+    policy_delay: int = _f(
+        1, "actor and target updates every N critic updates (SAC: its actor and temperature; its target every update)"
+    )
     target_noise: float = _f(0.0, "target policy smoothing noise std (0: none)")
     noise_clip: float = _f(0.5, "clip of the target smoothing noise")
     n_critics: int = _f(1, "ensemble size of the critic")
@@ -147,7 +149,11 @@ class Config:
     init_alpha: float = _f(
         1.0, "SAC initial temperature (0.01 where rewards are scaled: support=scaled or reward_scale=auto, as SimbaV2)"
     )
-    target_entropy: float | None = _f(None, "SAC target entropy (None: -|A|)")
+    target_entropy: float | None = _f(None, "SAC target entropy (None: -target_entropy_scale x |A|)")
+    target_entropy_scale: float = _f(
+        1.0,
+        "SAC target entropy per action dimension where target_entropy is None: -scale x |A| (SimbaV2, FlashSAC: 0.5)",
+    )
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -25,8 +25,8 @@ CATEGORICAL_KEYS = frozenset(
 # the neutral start: read by categorical and scalar critics (not by the Gaussian one)
 INIT_KEYS = frozenset({"critic_init", "critic_init_value"})
 GAUSSIAN_KEYS = frozenset({"fusion"})
-DETERMINISTIC_KEYS = frozenset({"exploration", "exploration_noise", "policy_delay", "target_noise", "noise_clip"})
-SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy"})
+DETERMINISTIC_KEYS = frozenset({"exploration", "exploration_noise", "target_noise", "noise_clip"})
+SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy", "target_entropy_scale"})
 
 
 @dataclass(frozen=True)
@@ -53,6 +53,7 @@ class AgentSpec:
                 "target": cfg.loss == "mse",  # a scalar target: the target kind does not enter
                 "critic_init_value": cfg.critic_init != "neutral",
                 "support_reach": cfg.support != "auto",
+                "target_entropy_scale": cfg.target_entropy is not None,
                 "noise_clip": cfg.target_noise == 0,
                 "reward_g_max": cfg.support != "scaled" and cfg.reward_scale != "auto",
             }

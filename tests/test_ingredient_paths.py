@@ -90,3 +90,43 @@ def test_the_reward_scale_discounts_with_the_runs_gamma():
     assert scaler.g == pytest.approx(1.75)  # 1, 1 + 0.5, 1 + 0.75
     g = np.array([1.0, 1.5, 1.75])
     assert scaler.scale == pytest.approx(max(g.std(), 1.75 / 5.0), rel=1e-6)
+
+
+def test_sac_target_entropy_scale():
+    def target(**sets):
+        return build_agent(qbins.make_config("sac", "Hopper-v4", hidden=(8,), **sets), 11, 3).target_entropy
+
+    assert target() == -3.0 and target(target_entropy_scale=0.5) == -1.5  # -|A|, -|A| / 2 (SimbaV2)
+    assert target(target_entropy=-2.0, target_entropy_scale=0.5) == -2.0  # an explicit target wins
+
+
+@pytest.mark.parametrize("compile", [False, True])
+def test_sac_policy_delay_steps_actor_and_temperature_every_nth_update(compile):
+    """At policy_delay=2 the first update moves the critic and its target only; the second moves the
+    actor and the temperature too. Eager and compiled take the same steps."""
+    from tests.test_agents import batch
+
+    torch.manual_seed(0)
+    a = build_agent(qbins.make_config("sac", "Pendulum-v1", hidden=(16,), policy_delay=2, compile=False), 3, 1)
+    if compile:
+        a.enable_compile(compile=False)  # the pure update, as compiled (uncompiled: the same maths, fast)
+    snap = lambda m: [p.detach().clone() for p in m.parameters()]  # noqa: E731
+    actor, critic, target, alpha = snap(a.actor), snap(a.critic), snap(a.critic_target), a.log_alpha.item()
+    m1 = a.update(batch(seed=0))
+    assert all(torch.equal(x, y) for x, y in zip(actor, snap(a.actor))) and a.log_alpha.item() == alpha
+    assert not all(torch.equal(x, y) for x, y in zip(critic, snap(a.critic)))
+    assert not all(torch.equal(x, y) for x, y in zip(target, snap(a.critic_target)))
+    assert "actor_loss" not in m1 and "critic_loss" in m1
+    m2 = a.update(batch(seed=1))
+    assert not all(torch.equal(x, y) for x, y in zip(actor, snap(a.actor))) and a.log_alpha.item() != alpha
+    assert "actor_loss" in m2 and "entropy" in m2
+
+
+def test_sac_policy_delay_of_one_is_the_plain_update():
+    """policy_delay=1 (SAC's default) steps everything at every update, eager and pure alike."""
+    from tests.test_compiled import assert_same, pair, run
+
+    eager, fn = pair("sac", compile=False)
+    assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
+    delayed_eager, delayed_fn = pair("sac", compile=False, policy_delay=2)
+    assert_same(delayed_eager, delayed_fn, run(delayed_eager), run(delayed_fn), atol=1e-6)

@@ -160,14 +160,16 @@ def deterministic_step(L: Layout, tau: float, T, obs, act, reward, next_obs, ter
 
 
 def sac_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, rtg, eps_pi, eps_next, do_actor=True):
-    """One update of a ``SACAgent`` on ``T``: temperature, critics, actor, Polyak (the new temperature used)."""
+    """One update of a ``SACAgent`` on ``T``: temperature, critics, actor, Polyak (the new temperature
+    used); without ``do_actor`` (a step delayed by ``policy_delay``) the critics and Polyak only."""
     a = L.agent
     with torch.no_grad():
-        log_prob = L.call(T, "actor.sample", obs, eps_pi)[1]
         log_alpha = T["log_alpha"]
-        alpha_grad = -(log_prob + a.target_entropy).mean()  # d/d log_alpha of the temperature loss
-        alpha_loss = -(log_alpha * (log_prob + a.target_entropy)).mean()
-        L.adam(T, "alpha_opt", {"log_alpha": alpha_grad})
+        if do_actor:
+            log_prob = L.call(T, "actor.sample", obs, eps_pi)[1]
+            alpha_grad = -(log_prob + a.target_entropy).mean()  # d/d log_alpha of the temperature loss
+            alpha_loss = -(log_alpha * (log_prob + a.target_entropy)).mean()
+            L.adam(T, "alpha_opt", {"log_alpha": alpha_grad})
         alpha = log_alpha.exp()
         target = L.call(T, "_target", Batch(obs, act, reward, next_obs, terminated, rtg), alpha, eps_next)
 
@@ -183,6 +185,10 @@ def sac_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, r
     grads, (loss, metrics) = grad(critic_objective, has_aux=True)(L.params(T, "critic_opt"))
     with torch.no_grad():
         L.adam(T, "critic_opt", grads)
+    if not do_actor:
+        with torch.no_grad():
+            L.polyak(T, "critic", tau)
+        return {**metrics, "critic_loss": loss, "alpha": alpha}
     agrads, actor_loss = grad(actor_objective, has_aux=True)(L.params(T, "actor_opt"))
     with torch.no_grad():
         L.adam(T, "actor_opt", agrads)
@@ -267,8 +273,8 @@ class CompiledSACUpdate(_Compiled):
     def __init__(self, agent, compile: bool = True):
         super().__init__(agent, sac_step, ("alpha_opt", "critic_opt", "actor_opt"), compile)
 
-    def __call__(self, batch: Batch, eps_pi: Tensor, eps_next: Tensor) -> dict[str, Tensor]:
-        return self._call(True, *batch, eps_pi, eps_next)
+    def __call__(self, batch: Batch, eps_pi: Tensor, eps_next: Tensor, do_actor: bool = True) -> dict[str, Tensor]:
+        return self._call(do_actor, *batch, eps_pi, eps_next)
 
 
 def stack_agents(agents: Sequence[nn.Module], layout: Layout) -> dict[str, Tensor]:

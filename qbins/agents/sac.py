@@ -5,6 +5,8 @@ temperature after its step (SB3 uses the value from before it; kept so committed
 alpha step: J(alpha) = -E[log alpha (log pi(a|s) + H_target)], H_target = -|A|;
 critic step: y = r + gamma (1 - d) (min_j Q_target_j(s', a') - alpha log pi(a'|s')), a' ~ pi(s');
 actor step: J(pi) = E[alpha log pi(a|s) - min_j Q_j(s, a)], a ~ pi(s) reparameterised.
+With ``policy_delay`` N the temperature and actor steps come every N-th update (FlashSAC: 2); the
+critic and its Polyak-averaged target every update.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ class SACAgent(Agent):
         self.critic = critic
         self.critic_target = frozen_copy(critic)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
-        self.target_entropy = -float(act_dim) if cfg.target_entropy is None else cfg.target_entropy
+        scale = cfg.target_entropy_scale
+        self.target_entropy = -scale * float(act_dim) if cfg.target_entropy is None else cfg.target_entropy
         self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
         self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
@@ -76,21 +79,24 @@ class SACAgent(Agent):
 
     def update_inputs(self, batch: Batch) -> tuple[tuple[Tensor, ...], bool]:
         """Count the update, prepare the batch (``Agent.prepare``) and draw its randomness:
-        ``((*batch, eps_pi, eps_next), True)``."""
+        ``((*batch, eps_pi, eps_next), do_actor)``, the actor and temperature stepping every
+        ``policy_delay``-th update (every update by default)."""
         self.n_updates += 1
         batch = self.prepare(batch)
-        return (*batch, torch.randn_like(batch.act), torch.randn_like(batch.act)), True
+        do_actor = self.n_updates % self.cfg.policy_delay == 0
+        return (*batch, torch.randn_like(batch.act), torch.randn_like(batch.act)), do_actor
 
     def _update(self, batch: Batch) -> dict[str, Tensor]:
-        (*fields, eps_pi, eps_next), _ = self.update_inputs(batch)
+        (*fields, eps_pi, eps_next), do_actor = self.update_inputs(batch)
         batch = Batch(*fields)
         if self.compiled is not None:
-            return self.compiled(batch, eps_pi, eps_next)
-        act, log_prob = self.actor.sample(batch.obs, eps_pi)
-        alpha_loss = self.alpha_loss(log_prob)
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_opt.step()
+            return self.compiled(batch, eps_pi, eps_next, do_actor)
+        if do_actor:
+            act, log_prob = self.actor.sample(batch.obs, eps_pi)
+            alpha_loss = self.alpha_loss(log_prob)
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
         alpha = self.log_alpha.detach().exp()
 
         loss, metrics = self.critic_loss(batch, alpha, eps_next)
@@ -98,6 +104,9 @@ class SACAgent(Agent):
         loss.backward()
         self.critic_opt.step()
 
+        if not do_actor:  # a delayed step: the critic and its target only
+            polyak_update(self.critic, self.critic_target, self.cfg.tau)
+            return {**metrics, "critic_loss": loss.detach(), "alpha": alpha}
         actor_loss = self.actor_loss(batch.obs, act, log_prob, alpha)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
