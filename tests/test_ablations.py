@@ -227,3 +227,23 @@ def test_fresh_verdict_leaves_out_the_screenings_seeds():
     assert "| Hopper (4-10) | 1 / 1 / " in text and "(3) |" in text  # seeds 4-6 only
     assert "| HalfCheetah (1-10) |" in text and "(6) |" in text  # HalfCheetah was never screened
     assert "on fresh seeds = " in text
+
+
+def test_mse_loss_sums_the_members_batch_means():
+    """Two members: each member's 0.5 mean squared error over the batch, summed over members."""
+    c = CategoricalCritic(2, 1, (4,), -1.0, 1.0, 3, loss="mse", target="hl_gauss", members=2)
+    with torch.no_grad():
+        c.net.layers[-1].weight.zero_()
+        c.net.layers[-1].bias.copy_(torch.tensor([[[0.0, 0.0, math.log(2.0)]], [[0.0, 0.0, 0.0]]]))
+    # member 0: E = 0.25; member 1: E = 0; targets 1.25 and 0.25
+    loss, _ = c.loss(torch.zeros(2, 2), torch.zeros(2, 1), torch.tensor([1.25, 0.25]))
+    want = 0.5 * (1.0**2 + 0.0**2) / 2 + 0.5 * (1.25**2 + 0.25**2) / 2
+    assert loss.item() == pytest.approx(want)
+
+
+def test_the_scalar_neutral_start_is_centred_at_critic_init_value():
+    a = build_agent(
+        resolve("sac", "Pendulum-v1", {"critic_init": "neutral", "critic_init_value": 2.5, "hidden": (8,)}), 3, 1
+    )
+    assert torch.equal(a.critic.net.layers[-1].bias, torch.full_like(a.critic.net.layers[-1].bias, 2.5))
+    assert torch.equal(a.critic_target.net.layers[-1].bias, a.critic.net.layers[-1].bias)

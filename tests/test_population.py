@@ -320,3 +320,28 @@ def test_an_interrupted_study_population_resumes_as_it_ran(tmp_path, monkeypatch
     assert not again.failed and all(r.get("resumed") for r in again.rows)
     for s in specs:
         assert_same_run(s.path(tmp_path / "u"), s.path(tmp_path / "r"))
+
+
+def test_population_groups_keep_tasks_and_labels_apart_and_sizes_even():
+    from qbins.study.runner import group_populations
+
+    ce = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1, 2), sets=TINY)
+    sac = expand(envs=["Pendulum-v1"], agents=["sac"], seeds=(1, 2, 3), sets=TINY)
+    groups = group_populations(ce + sac, 3)  # one worker by default
+    assert sorted((g[0].label, len(g)) for g in groups) == [("ce", 2), ("sac", 3)]
+    assert all(len({s.label for s in g}) == 1 for g in groups)
+    many = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=tuple(range(1, 15)), sets=TINY)
+    # 14 seeds in populations of at most 5: no size from 3 to 5 divides 14, and 2 is below half the largest
+    assert sorted(len(g) for g in group_populations(many, 5)) == [4, 5, 5]
+
+
+def test_a_rerun_keeps_each_recorded_population_apart(tmp_path):
+    from qbins.study.runner import POPULATION_FILE, group_populations
+
+    specs = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(5, 6, 7, 8), sets=TINY)
+    for s in specs:
+        s.path(tmp_path).mkdir(parents=True)
+        seeds = [5, 6] if s.seed < 7 else [7, 8]
+        (s.path(tmp_path) / POPULATION_FILE).write_text(json.dumps({"seeds": seeds}))
+    got = sorted([s.seed for s in g] for g in group_populations(specs, 4, 1, tmp_path))
+    assert got == [[5, 6], [7, 8]]
