@@ -333,6 +333,7 @@ def test_population_groups_keep_tasks_and_labels_apart_and_sizes_even():
     many = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=tuple(range(1, 15)), sets=TINY)
     # 14 seeds in populations of at most 5: no size from 3 to 5 divides 14, and 2 is below half the largest
     assert sorted(len(g) for g in group_populations(many, 5)) == [4, 5, 5]
+    assert [len(g) for g in group_populations(many[:8], 8)] == [8]  # one worker: nothing to fill, one population
 
 
 def test_a_rerun_keeps_each_recorded_population_apart(tmp_path):
