@@ -93,7 +93,7 @@ def test_console_script_no_traceback(tmp_path):
     assert (
         p.returncode == 2
         and "Traceback" not in p.stderr
-        and "allowed ce, kl, hlgauss, ce_plus, sac_ce, sac, td3, ctd4" in p.stderr
+        and "allowed ce, kl, hlgauss, ce_plus, sac_ce, sac_ce_recipe, sac, td3, ctd4" in p.stderr
     )
 
 

@@ -75,7 +75,7 @@ def test_load_errors(tmp_path):
     with pytest.raises(qbins.QbinsError, match="does not exist"):
         qbins.load(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(qbins.QbinsError, match="no checkpoint"):
+    with pytest.raises(qbins.QbinsError, match="neither checkpoint.pt nor resume.pt"):
         qbins.load(tmp_path / "empty")
 
 

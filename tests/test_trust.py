@@ -79,7 +79,7 @@ def test_support_auto_is_refused_for_agents_without_a_support():
 @pytest.mark.parametrize(
     "agent,key,value,why",
     [
-        ("sac", "policy_delay", 2, "used by"),
+        ("sac", "noise_clip", 0.3, "used by"),
         ("sac", "target_noise", 0.2, "used by"),
         ("sac", "exploration", "ou", "used by"),
         ("td3", "alpha_lr", 1e-3, "used by"),
@@ -191,10 +191,10 @@ def test_a_mistyped_set_key_suggests_the_key():
 
 def test_cli_warnings_are_one_line_and_box2d_is_quiet():
     p = _cli(
-        "train", "--agent", "sac", "--env", "BipedalWalker-v3", "--set", "policy_delay=2", "--dry-run", "--steps", "0"
+        "train", "--agent", "sac", "--env", "BipedalWalker-v3", "--set", "target_noise=0.2", "--dry-run", "--steps", "0"
     )
     assert p.returncode == 0, p.stderr
-    assert "qbins: warning: policy_delay=2 is ignored by sac" in p.stderr
+    assert "qbins: warning: target_noise=0.2 is ignored by sac" in p.stderr
     assert "Swig" not in p.stderr and "swigvarlink" not in p.stderr and "DeprecationWarning" not in p.stderr
 
 
