@@ -29,8 +29,7 @@ def _git(repo: Path, *args: str) -> bytes:
 
 
 def simbav2(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
-    frames, prov = [], []
-    for path, algorithm, protocol in (
+    files = (
         (
             "results/baseline/sac.csv",
             "SAC",
@@ -56,35 +55,8 @@ def simbav2(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
             "MR.Q",
             "MR.Q (1 update per env step) as run by the SimbaV2 authors; evaluation every 5,000 env steps",
         ),
-    ):
-        d = pd.read_csv(io.BytesIO(_git(repo, "show", f"{commit}:{path}")))
-        d = d.assign(env_name=d.env_name.str.replace("_v4", "-v4", regex=False))  # the UTD study writes Hopper_v4
-        d = d[(d.metric == "avg_return") & d.env_name.isin([f"{t}-v4" for t in TASKS]) & (d.env_step <= MAX_STEP)]
-        frames.append(
-            pd.DataFrame(
-                dict(
-                    source="SimbaV2",
-                    algorithm=algorithm,
-                    task=d.env_name.str.split("-").str[0],
-                    env=d.env_name,
-                    seed=d.seed.astype(int),
-                    step=d.env_step.astype(int),
-                    value=d.value.astype(float),
-                )
-            )
-        )
-        prov.append(
-            dict(
-                source="SimbaV2",
-                algorithm=algorithm,
-                repository="https://github.com/dojeon-ai/SimbaV2",
-                path=path,
-                commit=commit,
-                seeds=int(d.seed.nunique()),
-                protocol=protocol + "; the value is the mean return of the evaluation episodes (avg_return)",
-            )
-        )
-    return pd.concat(frames), prov
+    )
+    return long_format(repo, commit, "SimbaV2", "https://github.com/dojeon-ai/SimbaV2", files)
 
 
 def td3(repo: Path, commit: str) -> tuple[pd.DataFrame, list[dict]]:
