@@ -126,20 +126,29 @@ def test_one_population_update_matches_each_agents_own(name):
             assert torch.allclose(value["exp_avg_sq"], twin["exp_avg_sq"], atol=1e-8) and value["step"] == twin["step"]
 
 
+def _interrupt_at(monkeypatch, step: int):
+    """Make the training loop stop (as Ctrl-C would, unsaved since the last checkpoint) at ``step``;
+    returns the real update step, to put back."""
+    import qbins.training.loop as loop
+
+    real = loop._update_step
+
+    def interrupt(active, members, population):
+        if active[0].state.step == step:
+            raise KeyboardInterrupt
+        real(active, members, population)
+
+    monkeypatch.setattr(loop, "_update_step", interrupt)
+    return real
+
+
 def test_population_resumes_bit_identical(tmp_path, monkeypatch):
     """Interrupted after its step-400 checkpoint, the population resumes and ends as if never stopped."""
     import qbins.training.loop as loop
 
     cfgs = [cfg(seed=1, checkpoint_every=200), cfg(seed=2, checkpoint_every=200)]
     train_population(cfgs, [tmp_path / "u1", tmp_path / "u2"], progress=False)
-    real = loop._update_step
-
-    def interrupt(active, members, population):
-        if active[0].state.step == 450:
-            raise KeyboardInterrupt
-        real(active, members, population)
-
-    monkeypatch.setattr(loop, "_update_step", interrupt)
+    real = _interrupt_at(monkeypatch, 450)
     with pytest.raises(KeyboardInterrupt):
         train_population(cfgs, [tmp_path / "r1", tmp_path / "r2"], progress=False)
     assert (tmp_path / "r1" / "resume.pt").is_file() and not (tmp_path / "r1" / "summary.json").exists()
@@ -305,14 +314,7 @@ def test_an_interrupted_study_population_resumes_as_it_ran(tmp_path, monkeypatch
     specs = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1, 2), sets=sets)
     whole = run_study(specs, tmp_path / "u", workers=1, population=2, progress=False)
     assert not whole.failed
-    real = loop._update_step
-
-    def interrupt(active, members, population):
-        if active[0].state.step == 450:
-            raise KeyboardInterrupt
-        real(active, members, population)
-
-    monkeypatch.setattr(loop, "_update_step", interrupt)
+    real = _interrupt_at(monkeypatch, 450)
     with pytest.raises(KeyboardInterrupt):
         run_population(specs, str(tmp_path / "r"))
     monkeypatch.setattr(loop, "_update_step", real)
