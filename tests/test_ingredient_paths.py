@@ -130,3 +130,13 @@ def test_sac_policy_delay_of_one_is_the_plain_update():
     assert_same(eager, fn, run(eager), run(fn), atol=1e-6)
     delayed_eager, delayed_fn = pair("sac", compile=False, policy_delay=2)
     assert_same(delayed_eager, delayed_fn, run(delayed_eager), run(delayed_fn), atol=1e-6)
+
+
+def test_each_actor_maximises_its_own_reduction_of_the_scalar_twins():
+    """Behind SAC's actor the smaller of the twin Q-values, behind a TD3-style actor Q_1."""
+    obs, act = torch.randn(5, 3), torch.rand(5, 1) * 2 - 1
+    for agent, reduce in (("sac", "min"), ("td3", "first")):
+        a = build_agent(qbins.make_config(agent, "Pendulum-v1", hidden=(8,)), 3, 1)
+        q = a.critic(obs, act)  # (2, B)
+        want = q.min(0).values if reduce == "min" else q[0]
+        assert a.critic.actor_reduce == reduce and torch.equal(a.critic.q_value(obs, act), want)
