@@ -129,7 +129,7 @@ def env_id(env: EnvLike) -> str:
         registered = gym.registry.get(spec.id) if spec is not None else None
         if registered is not None and _same_training_env(spec, registered):
             return spec.id  # gym.make(id) as it came: its task preset applies
-        name = "".join(c if c.isalnum() else "_" for c in type(instance.unwrapped).__name__)
+        name = type(instance.unwrapped).__name__
         remade = _register_spec(spec, name) if spec is not None else None
         if remade is not None:
             return remade
@@ -149,7 +149,7 @@ def env_id(env: EnvLike) -> str:
         factory, name = (lambda **kwargs: env()), getattr(env, "__name__", "Env").strip("<>") or "Env"
     else:
         raise QbinsError(f"env {env!r} is invalid: expected a Gymnasium id, module:EnvId, a gymnasium.Env or a factory")
-    new_id = _user_id("".join(c if c.isalnum() else "_" for c in name))
+    new_id = _user_id(name)
     gym.register(id=new_id, entry_point=factory)
     return new_id
 
@@ -162,6 +162,8 @@ def _same_training_env(spec, registered) -> bool:
 
 
 def _user_id(name: str) -> str:
+    """A new id ``qbins-user/<Name><n>-v0`` for an env qbins registers (``name`` made id-safe)."""
+    name = "".join(c if c.isalnum() else "_" for c in name)
     return f"qbins-user/{name}{sum(1 for k in gym.registry if k.startswith(f'qbins-user/{name}'))}-v0"
 
 
