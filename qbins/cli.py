@@ -420,7 +420,8 @@ def _add_study(sub) -> None:
         "--keep-resume",
         action="store_true",
         help="keep each finished run's resume.pt (its replay buffer), so that runs can be extended "
-        "(qbins train --resume RUN --steps N); default: deleted when the run finishes",
+        "(qbins train --resume RUN --steps N); default: deleted when the run finishes, and from the "
+        "finished runs already in --out",
     )
     st.set_defaults(func=_study)
 

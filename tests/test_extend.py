@@ -98,6 +98,23 @@ def test_a_study_deletes_finished_runs_resume_points_unless_asked_to_keep_them(t
     assert qbins.resume(kept.parent, steps=400).summary["total_steps"] == 400
 
 
+def test_a_study_deletes_the_resume_point_a_kill_left_beside_a_finished_run(tmp_path):
+    """Killed after a run's summary.json but before the study deleted its resume.pt: the rerun,
+    which skips the finished run, deletes it (and keeps it with keep_resume)."""
+    import shutil
+
+    from qbins.study import expand, run_study
+
+    specs = expand(envs=["Pendulum-v1"], agents=["ce"], seeds=(1,), sets={**BASE, "steps": 300})
+    run_study(specs, tmp_path / "kept", workers=1, progress=False, keep_resume=True)
+    [left] = list((tmp_path / "kept").rglob("resume.pt"))
+    shutil.copytree(tmp_path / "kept", tmp_path / "study")
+    run_study(specs, tmp_path / "kept", workers=1, progress=False, keep_resume=True)
+    assert left.is_file()
+    run_study(specs, tmp_path / "study", workers=1, progress=False)
+    assert not list((tmp_path / "study").rglob("resume.pt"))
+
+
 def _filled(capacity: int, n: int) -> ReplayBuffer:
     buf = ReplayBuffer(capacity, 2, 1, 0.99)
     for i in range(n):

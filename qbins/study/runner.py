@@ -184,7 +184,8 @@ def run_study(
     (``qbins.training.train_population``; one worker or Ray task per population). Finished runs made
     with other settings are refused (QbinsError) unless ``rerun_changed``. A finished run's
     ``resume.pt`` (its replay buffer: a grid of long runs would fill a disk) is deleted unless
-    ``keep_resume`` (then each run can be extended, ``qbins.resume(run_dir, steps=N)``)."""
+    ``keep_resume`` (then each run can be extended, ``qbins.resume(run_dir, steps=N)``), also that
+    of a finished run found in ``out`` (a study killed as a run finished leaves one)."""
     if executor not in EXECUTORS:
         raise QbinsError(f"unknown executor {executor!r}: allowed {', '.join(EXECUTORS)}")
     workers = workers or (1 if study == "timing" else mp.cpu_count())
@@ -223,6 +224,8 @@ def _run_locked(
     for spec in specs:
         if is_done(spec.path(out)):
             rows[spec.name] = _row(spec, out, {"status": "ok", **io.read_json(spec.path(out) / "summary.json")})
+            if not keep_resume:  # a study killed between a run's summary.json and this deletion left it
+                (spec.path(out) / RESUME_FILE).unlink(missing_ok=True)
         else:
             todo.append(spec)
     _write_index(out, rows, specs, previous)
