@@ -86,6 +86,12 @@ class Config:
     hidden: tuple[int, ...] = _f((256, 256), "hidden layer sizes of every MLP")
     actor_lr: float = _f(3e-4, "actor Adam learning rate (Table 2)")
     critic_lr: float = _f(3e-4, "critic Adam learning rate (Table 2)")
+    lr_end_scale: float = _f(
+        1.0,
+        "the actor's and critics' learning rates at the last step as a fraction of actor_lr and critic_lr: "
+        "they decay linearly from the first update to step `steps` (1: constant; FlashSAC: 0.5); the SAC "
+        "temperature's alpha_lr stays",
+    )
     gamma: float = _f(
         0.99,
         "discount factor, or auto: clip((T/5 - 1) / (T/5), 0.95, 0.995) for the task's time limit T (0.995 at 1,000)",
@@ -101,6 +107,12 @@ class Config:
     exploration_noise: float = _f(0.1, "std of the exploration noise, in [-1, 1] action units")
     policy_delay: int = _f(
         1, "actor and target updates every N critic updates (SAC: its actor and temperature; its target every update)"
+    )
+    n_step: int = _f(
+        1,
+        "n-step returns: the TD target sums up to n rewards of the stored trajectory (not past its episode's "
+        "end) before it bootstraps with gamma^m; SAC adds the current policy's entropy bonus at the states "
+        "in between (MR.Q: 3)",
     )
     target_noise: float = _f(0.0, "target policy smoothing noise std (0: none)")
     noise_clip: float = _f(0.5, "clip of the target smoothing noise")
@@ -170,7 +182,7 @@ class Config:
             raise QbinsError(f"wandb={self.wandb!r} is invalid: a W&B project name cannot contain {' '.join(bad)}")
         if not 0 <= self.seed <= MAX_SEED:
             raise QbinsError(f"seed={self.seed} is invalid: allowed 0 <= seed <= {MAX_SEED} (2**32 - 1)")
-        positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics", "updates_per_step"]
+        positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics", "updates_per_step", "n_step"]
         for name in positive:
             if getattr(self, name) <= 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
@@ -192,7 +204,7 @@ class Config:
         for name in ["actor_lr", "critic_lr", "alpha_lr", "init_alpha"]:
             if not getattr(self, name) > 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be > 0")
-        for name in ["exploration_noise", "target_noise", "noise_clip", "support_reach"]:
+        for name in ["exploration_noise", "target_noise", "noise_clip", "support_reach", "lr_end_scale"]:
             if getattr(self, name) < 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if not self.hidden or any(h <= 0 for h in self.hidden):

@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from qbins.buffer import ReplayBuffer, discounted_return_to_go
+from qbins.buffer import STORED, ReplayBuffer, discounted_return_to_go
 
 
 def test_discounted_return_to_go_by_hand():
@@ -73,6 +73,9 @@ def test_cpu_writes_round_as_torch_does_and_samples_gather_the_same_rows():
     batch = buf.sample(16, torch.Generator().manual_seed(1))
     idx = torch.randint(0, 8, (16,), generator=torch.Generator().manual_seed(1))
     for name, got in zip(batch._fields, batch):
+        if name not in STORED:  # the n-step fields: absent from a one-step buffer's batches
+            assert got is None, name
+            continue
         assert torch.equal(got, getattr(buf, name)[idx]) and got.is_contiguous(), name
 
 

@@ -270,7 +270,7 @@ def test_an_update_uses_the_randomness_update_inputs_drew(name):
     got = metrics["critic_loss"]
     torch.manual_seed(3)
     inputs, _ = ref.update_inputs(b)
-    n_draws = 2 if name == "sac" else 1
+    n_draws = 3 if name == "sac" else 1  # sac: eps_pi, eps_next, eps_mid (None for one-step returns)
     batch, draws = type(b)(*inputs[:-n_draws]), inputs[-n_draws:]
     if name == "sac":  # the temperature's step comes first; the critic sees alpha after it
         _, log_prob = ref.actor.sample(batch.obs, draws[0])

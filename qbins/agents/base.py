@@ -52,6 +52,16 @@ class Agent(nn.Module):
             self.register_buffer("obs_std", torch.ones(obs_dim))
         if self.reward_scaler is not None:
             self.register_buffer("value_scale", torch.ones(()))
+        if cfg.lr_end_scale != 1.0:  # the learning-rate schedule's factor, set from the step (not saved)
+            self.register_buffer("lr_scale", torch.ones(()), persistent=False)
+
+    def set_lr_scale(self, scale: float) -> None:
+        """Scale the actor's and critics' learning rates to ``scale`` x actor_lr / critic_lr (the
+        ``lr_end_scale`` schedule; the pure update reads the ``lr_scale`` buffer, Adam its groups)."""
+        self.lr_scale.fill_(scale)
+        for opt, lr in ((self.actor_opt, self.cfg.actor_lr), (self.critic_opt, self.cfg.critic_lr)):
+            for group in opt.param_groups:
+                group["lr"] = lr * scale
 
     @property
     def device(self) -> torch.device:
@@ -78,6 +88,10 @@ class Agent(nn.Module):
         if self.cfg.critic_init == "neutral":  # re-centre the (still untrained) output on the new atoms
             self.critic.init_neutral(self.cfg.critic_init_value, shrink=False)
         self.critic_target.load_state_dict(self.critic.state_dict())
+
+    def discount(self, batch: Batch) -> float | Tensor:
+        """The bootstrap's discount: gamma, or an n-step batch's gamma^m per sample, (B,)."""
+        return self.cfg.gamma if batch.discount is None else batch.discount
 
     def lower_bound(self, batch: Batch) -> Tensor | None:
         """The TD target's lower bound for ``batch``, in the networks' units ('vmin': a categorical
@@ -112,6 +126,8 @@ class Agent(nn.Module):
         normalised and rewards and return-to-go bounds divided by the scale of the moment."""
         if self.obs_normaliser is not None:
             batch = batch._replace(obs=self.norm_obs(batch.obs), next_obs=self.norm_obs(batch.next_obs))
+            if batch.mid_obs is not None:
+                batch = batch._replace(mid_obs=self.norm_obs(batch.mid_obs))
         if self.reward_scaler is not None:
             self.value_scale.fill_(self.reward_scaler.scale)
             batch = batch._replace(

@@ -110,6 +110,8 @@ class Layout:
 
     def adam(self, T: dict[str, Tensor], attr: str, grads: dict[str, Tensor]) -> None:
         lr, b1, b2, eps = self.hyper[attr]
+        if "lr_scale" in T and attr != "alpha_opt":  # the lr_end_scale schedule (the temperature's lr stays)
+            lr = lr * T["lr_scale"]
         for n in self.opt_params[attr]:
             p, g = T[n], grads[n]
             m, v, step = (T[f"{attr}/{n}/{f}"] for f in ADAM_FIELDS)
@@ -131,10 +133,14 @@ class Layout:
             t.copy_(torch.lerp(t, T[n], tau)) if self.batched else t.lerp_(T[n], tau)
 
 
-def deterministic_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, rtg, noise, do_actor: bool):
-    """One update of a ``DeterministicAgent`` (ce, kl, td3, ctd4) on ``T``, in place; returns its metrics."""
+def deterministic_step(L: Layout, tau: float, T, *fields_noise, do_actor: bool):
+    """One update of a ``DeterministicAgent`` (ce, kl, td3, ctd4) on ``T``, in place; returns its metrics.
+    ``fields_noise``: the batch's fields (``Batch`` order), then the target smoothing noise."""
+    *fields, noise = fields_noise
+    batch = Batch(*fields)
+    obs, act = batch.obs, batch.act
     with torch.no_grad():
-        target = L.call(T, "_target", Batch(obs, act, reward, next_obs, terminated, rtg), noise)
+        target = L.call(T, "_target", batch, noise)
 
     def critic_objective(wrt):
         loss, metrics = L.objective("critic.loss", wrt, T, obs, act, target)
@@ -159,9 +165,13 @@ def deterministic_step(L: Layout, tau: float, T, obs, act, reward, next_obs, ter
     return metrics
 
 
-def sac_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, rtg, eps_pi, eps_next, do_actor=True):
+def sac_step(L: Layout, tau: float, T, *fields_eps, do_actor=True):
     """One update of a ``SACAgent`` on ``T``: temperature, critics, actor, Polyak (the new temperature
-    used); without ``do_actor`` (a step delayed by ``policy_delay``) the critics and Polyak only."""
+    used); without ``do_actor`` (a step delayed by ``policy_delay``) the critics and Polyak only.
+    ``fields_eps``: the batch's fields (``Batch`` order), then ``eps_pi``, ``eps_next``, ``eps_mid``."""
+    *fields, eps_pi, eps_next, eps_mid = fields_eps
+    batch = Batch(*fields)
+    obs, act = batch.obs, batch.act
     a = L.agent
     with torch.no_grad():
         log_alpha = T["log_alpha"]
@@ -171,7 +181,7 @@ def sac_step(L: Layout, tau: float, T, obs, act, reward, next_obs, terminated, r
             alpha_loss = -(log_alpha * (log_prob + a.target_entropy)).mean()
             L.adam(T, "alpha_opt", {"log_alpha": alpha_grad})
         alpha = log_alpha.exp()
-        target = L.call(T, "_target", Batch(obs, act, reward, next_obs, terminated, rtg), alpha, eps_next)
+        target = L.call(T, "_target", batch, alpha, eps_next, eps_mid)
 
     def critic_objective(wrt):
         loss, metrics = L.objective("critic.loss", wrt, T, obs, act, target)
@@ -227,22 +237,25 @@ class _Compiled:
             _allow_many_graphs()
         if batched:  # vmap's per-op fallback warnings (e.g. prims::fma while compiling) say nothing to a user
             torch._C._functorch._set_vmap_fallback_warning_enabled(False)
-        self.fns: dict[bool, Callable] = {}
+        self.fns: dict[tuple, Callable] = {}
         self.compile_time_s = 0.0
 
-    def _fn(self, flag: bool, eager: bool = False) -> Callable:
+    def _fn(self, flag: bool, absent: tuple[bool, ...], eager: bool = False) -> Callable:
+        """The step for the static actor flag; ``absent``: which inputs are None (a one-step batch's
+        n-step fields), which vmap must not map over."""
         fn = partial(self._step, do_actor=flag)
         if self.batched:
-            fn = vmap(fn)
+            fn = vmap(fn, in_dims=(0, *(None if a else 0 for a in absent)))
         return fn if eager or not self.compile else torch.compile(fn, fullgraph=True, dynamic=False)
 
     def _call(self, flag: bool, *args) -> dict[str, Tensor]:
-        first = flag not in self.fns
+        key = (flag, tuple(a is None for a in args))
+        first = key not in self.fns
         if first:
-            self.fns[flag] = self._fn(flag)
+            self.fns[key] = self._fn(*key)
         t0 = time.perf_counter()
         try:
-            out = self.fns[flag](self.T, *args)
+            out = self.fns[key](self.T, *args)
         except Exception as e:  # no working compiler here: same maths, uncompiled
             if not self.compile:
                 raise
@@ -250,8 +263,8 @@ class _Compiled:
                 f"torch.compile is unavailable ({type(e).__name__}: {e}); running the update eagerly", stacklevel=3
             )
             self.compile = False
-            self.fns = {flag: self._fn(flag, eager=True)}
-            out = self.fns[flag](self.T, *args)
+            self.fns = {key: self._fn(*key, eager=True)}
+            out = self.fns[key](self.T, *args)
         if first:
             self.compile_time_s += time.perf_counter() - t0
         return out
@@ -273,8 +286,10 @@ class CompiledSACUpdate(_Compiled):
     def __init__(self, agent, compile: bool = True):
         super().__init__(agent, sac_step, ("alpha_opt", "critic_opt", "actor_opt"), compile)
 
-    def __call__(self, batch: Batch, eps_pi: Tensor, eps_next: Tensor, do_actor: bool = True) -> dict[str, Tensor]:
-        return self._call(do_actor, *batch, eps_pi, eps_next)
+    def __call__(
+        self, batch: Batch, eps_pi: Tensor, eps_next: Tensor, do_actor: bool = True, eps_mid: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        return self._call(do_actor, *batch, eps_pi, eps_next, eps_mid)
 
 
 def stack_agents(agents: Sequence[nn.Module], layout: Layout) -> dict[str, Tensor]:
@@ -314,6 +329,6 @@ class PopulationUpdate(_Compiled):
         """``flag``: whether the actor and targets update (default: the first seed's); the loop passes
         the running seeds' flag, as a stopped seed's inputs must not decide it."""
         flag = inputs[0][1] if flag is None else flag
-        args = [torch.stack(xs) for xs in zip(*(i[0] for i in inputs))]  # each (S, B, ...)
+        args = [None if xs[0] is None else torch.stack(xs) for xs in zip(*(i[0] for i in inputs))]  # (S, B, ...)
         with torch.autocast(self.agent.device.type, dtype=torch.bfloat16, enabled=self.agent.precision == "bf16"):
             return self._call(flag, *args)

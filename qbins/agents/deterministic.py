@@ -79,7 +79,8 @@ class DeterministicAgent(Agent):
         if cfg.target_noise > 0:
             next_act = (next_act + (noise * cfg.target_noise).clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(-1.0, 1.0)
         bound = self.lower_bound(batch)
-        return self.critic_target.target(batch.next_obs, next_act, batch.reward, batch.terminated, cfg.gamma, bound)
+        gamma = self.discount(batch)
+        return self.critic_target.target(batch.next_obs, next_act, batch.reward, batch.terminated, gamma, bound)
 
     def critic_loss(self, batch: Batch, noise: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         with torch.no_grad():

@@ -3,7 +3,8 @@
 Order: temperature, critics, actor, Polyak (as SB3), except that the critic and actor steps use the
 temperature after its step (SB3 uses the value from before it; kept so committed studies reproduce).
 alpha step: J(alpha) = -E[log alpha (log pi(a|s) + H_target)], H_target = -|A|;
-critic step: y = r + gamma (1 - d) (min_j Q_target_j(s', a') - alpha log pi(a'|s')), a' ~ pi(s');
+critic step: y = r + gamma (1 - d) (min_j Q_target_j(s', a') - alpha log pi(a'|s')), a' ~ pi(s')
+(with ``n_step``: the n-step return and its intermediate entropy bonuses, ``soft_reward``, and gamma^m);
 actor step: J(pi) = E[alpha log pi(a|s) - min_j Q_j(s, a)], a ~ pi(s) reparameterised.
 With ``policy_delay`` N the temperature and actor steps come every N-th update (FlashSAC: 2); the
 critic and its Polyak-averaged target every update.
@@ -45,22 +46,34 @@ class SACAgent(Agent):
     def alpha_loss(self, log_prob: Tensor) -> Tensor:
         return -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
 
-    def _target(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None) -> Tensor:
+    def _target(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None, eps_mid: Tensor | None = None):
         next_act, next_log_prob = self.actor.sample(batch.next_obs, eps_next)
         bound = self.lower_bound(batch)
         return self.critic_target.target(
             batch.next_obs,
             next_act,
-            batch.reward,
+            self.soft_reward(batch, alpha, eps_mid),
             batch.terminated,
-            self.cfg.gamma,
+            self.discount(batch),
             bound,
             next_bonus=-alpha * next_log_prob,
         )
 
-    def critic_loss(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None):
+    def soft_reward(self, batch: Batch, alpha: Tensor, eps_mid: Tensor | None = None) -> Tensor:
+        """The reward part of the soft TD target: r, or an n-step return with the entropy bonus of
+        each intermediate state, sum_{k=1}^{m-1} gamma^k (-alpha log pi(a_k|s_k)), a_k drawn afresh
+        from the current policy (the stored actions came from older ones; Haarnoja et al. 2018,
+        eq. 3 unrolled). (B,)"""
+        if batch.mid_obs is None:
+            return batch.reward
+        b, k, o = batch.mid_obs.shape
+        eps = None if eps_mid is None else eps_mid.reshape(b * k, -1)
+        _, log_prob = self.actor.sample(batch.mid_obs.reshape(b * k, o), eps)  # (B k,)
+        return batch.reward - alpha * (batch.mid_weight * log_prob.reshape(b, k)).sum(1)
+
+    def critic_loss(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None, eps_mid: Tensor | None = None):
         with torch.no_grad():
-            target = self._target(batch, alpha, eps_next)
+            target = self._target(batch, alpha, eps_next, eps_mid)
         return self.critic.loss(batch.obs, batch.act, target)
 
     def actor_loss(self, obs: Tensor, act: Tensor, log_prob: Tensor, alpha: Tensor) -> Tensor:
@@ -79,18 +92,21 @@ class SACAgent(Agent):
 
     def update_inputs(self, batch: Batch) -> tuple[tuple[Tensor, ...], bool]:
         """Count the update, prepare the batch (``Agent.prepare``) and draw its randomness:
-        ``((*batch, eps_pi, eps_next), do_actor)``, the actor and temperature stepping every
-        ``policy_delay``-th update (every update by default)."""
+        ``((*batch, eps_pi, eps_next, eps_mid), do_actor)``, the actor and temperature stepping every
+        ``policy_delay``-th update (every update by default); ``eps_mid`` (B, n-1, A) for an n-step
+        batch's intermediate states, else None."""
         self.n_updates += 1
         batch = self.prepare(batch)
         do_actor = self.n_updates % self.cfg.policy_delay == 0
-        return (*batch, torch.randn_like(batch.act), torch.randn_like(batch.act)), do_actor
+        eps_pi, eps_next = torch.randn_like(batch.act), torch.randn_like(batch.act)
+        eps_mid = None if batch.mid_obs is None else batch.act.new_empty(*batch.mid_obs.shape[:2], self.act_dim).normal_()
+        return (*batch, eps_pi, eps_next, eps_mid), do_actor
 
     def _update(self, batch: Batch) -> dict[str, Tensor]:
-        (*fields, eps_pi, eps_next), do_actor = self.update_inputs(batch)
+        (*fields, eps_pi, eps_next, eps_mid), do_actor = self.update_inputs(batch)
         batch = Batch(*fields)
         if self.compiled is not None:
-            return self.compiled(batch, eps_pi, eps_next, do_actor)
+            return self.compiled(batch, eps_pi, eps_next, do_actor, eps_mid)
         if do_actor:
             act, log_prob = self.actor.sample(batch.obs, eps_pi)
             alpha_loss = self.alpha_loss(log_prob)
@@ -99,7 +115,7 @@ class SACAgent(Agent):
             self.alpha_opt.step()
         alpha = self.log_alpha.detach().exp()
 
-        loss, metrics = self.critic_loss(batch, alpha, eps_next)
+        loss, metrics = self.critic_loss(batch, alpha, eps_next, eps_mid)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()

@@ -39,7 +39,7 @@ def project(
     next_probs: Tensor,
     rewards: Tensor,
     terminated: Tensor,
-    gamma: float,
+    gamma: float | Tensor,
     support: Tensor,
     lower_bound: Tensor | None = None,
     next_bonus: Tensor | None = None,
@@ -59,7 +59,7 @@ def project(
     Args:
         next_probs: (B, K) target-network probabilities at (s', a').
         rewards, terminated: (B,). ``terminated`` is 1 where the episode ended by termination.
-        gamma: discount.
+        gamma: discount, or a per-sample discount (B,) (an n-step return's gamma^m).
         support: (K,) evenly spaced atoms.
         lower_bound: optional (B,) per-sample lower bound (use -inf for "no bound").
         next_bonus: optional (B,) per-sample shift of the next state's atoms.
@@ -71,6 +71,9 @@ def project(
     dz = (v_max - v_min) / (k - 1)
     not_done = (1.0 - terminated.to(next_probs.dtype)).unsqueeze(-1)  # (B, 1)
     atoms = support if next_bonus is None else support + next_bonus.to(next_probs.dtype).unsqueeze(-1)  # (B, K)
+    if isinstance(gamma, Tensor):  # a per-sample discount (n-step returns: gamma^m), (B,)
+        not_done = not_done * gamma.to(next_probs.dtype).unsqueeze(-1)
+        gamma = 1.0
     tz = rewards.to(next_probs.dtype).unsqueeze(-1) + gamma * not_done * atoms  # (B, K)
     if lower_bound is not None:
         tz = torch.maximum(tz, lower_bound.to(tz.dtype).unsqueeze(-1))

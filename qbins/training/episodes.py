@@ -104,6 +104,22 @@ def collect(cfg: Config, env, agent, buffer: ReplayBuffer, obs, step: int, episo
     return next_obs, reward, terminated, truncated
 
 
+def lr_scale(cfg: Config, step: int) -> float:
+    """The learning rates' factor at env ``step`` under ``lr_end_scale``: 1 at the first update
+    (step warmup_steps + 1), ``lr_end_scale`` at the last (step ``steps``), linear in between.
+
+    lr(t) = lr_0 (1 + (s - 1) u),  u = clip((t - w - 1) / (T - w - 1), 0, 1)."""
+    span = cfg.steps - cfg.warmup_steps - 1
+    u = min(max((step - cfg.warmup_steps - 1) / span, 0.0), 1.0) if span > 0 else 1.0
+    return 1.0 + (cfg.lr_end_scale - 1.0) * u
+
+
+def schedule(cfg: Config, agent, step: int) -> None:
+    """Set the agent's learning rates for the updates of env ``step`` (nothing when they are constant)."""
+    if cfg.lr_end_scale != 1.0:
+        agent.set_lr_scale(lr_scale(cfg, step))
+
+
 def update(cfg: Config, agent, buffer: ReplayBuffer, sampler: torch.Generator, step: int) -> dict[str, torch.Tensor]:
     """One gradient update once the warm-up is over and the buffer holds a batch (else nothing)."""
     if step > cfg.warmup_steps and len(buffer) >= cfg.batch_size:
@@ -113,6 +129,7 @@ def update(cfg: Config, agent, buffer: ReplayBuffer, sampler: torch.Generator, s
 
 def updates(cfg: Config, agent, buffer: ReplayBuffer, sampler: torch.Generator, step: int, episode) -> None:
     """``updates_per_step`` gradient updates of one env step, each added to ``episode``'s sums."""
+    schedule(cfg, agent, step)
     for _ in range(cfg.updates_per_step):
         episode.add_update(update(cfg, agent, buffer, sampler, step))
 

@@ -29,6 +29,7 @@ from qbins.training.episodes import (
     check_finite_step,
     collect,
     evaluate,
+    schedule,
     set_auto_support,
     updates,
 )
@@ -340,6 +341,8 @@ def _update_step(active: list[Member], members: list[Member], population) -> Non
         for m in ready:
             updates(m.cfg, m.agent, m.buffer, m.sampler, m.state.step, m.ep)
         return
+    for m in ready:
+        schedule(m.cfg, m.agent, m.state.step)  # each agent's lr_scale is a view of its slice of the stack
     for _ in range(members[0].cfg.updates_per_step if ready else 0):
         _population_update(ready, members, population)
 

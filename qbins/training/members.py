@@ -88,7 +88,7 @@ def make_member(
     if out is not None and not resume:
         prepare_run_dir(out, overwrite)
     agent = build_agent(cfg, obs_dim, act_dim)
-    buffer = ReplayBuffer(min(cfg.buffer_size, max(bound, 1)), obs_dim, act_dim, cfg.gamma, cfg.device)
+    buffer = ReplayBuffer(min(cfg.buffer_size, max(bound, 1)), obs_dim, act_dim, cfg.gamma, cfg.device, cfg.n_step)
     sampler = torch.Generator().manual_seed(cfg.seed)
     m = Member(cfg, out, env, eval_env, agent, buffer, sampler, LoopState(), bound)
     m.obs, _ = env.reset(seed=cfg.seed)
