@@ -9,7 +9,11 @@ median of ``--repeats`` blocks of ``--n`` calls, and prints per variant the ms o
 the ingredients' share of it. The env's own step (MuJoCo) is timed too, so the share is of a whole
 env step as a run pays it.
 
-Usage: python benchmarks/ingredient_cost.py [--n 300] [--repeats 5] [--compile|--no-compile]
+``--variants level`` times instead the cheap ingredients of the best one-update-per-step agents
+(docs/mujoco.md, "Level with the best UTD-1 agents") each on top of the recipe, and the recipe at
+two updates per env step (its learning step pays both updates).
+
+Usage: python benchmarks/ingredient_cost.py [--n 300] [--repeats 5] [--compile|--no-compile] [--variants recipe|level]
 """
 
 from __future__ import annotations
@@ -30,6 +34,17 @@ VARIANTS = {
     "sac_ce+support=scaled": ("sac_ce", dict(support="scaled")),
     "sac_ce+scaled+obs_norm": ("sac_ce", dict(support="scaled", obs_norm=True)),
 }
+
+
+def level_variants() -> dict[str, tuple[str, dict]]:
+    """``sac``, the recipe, each ingredient of ``qbins.study.grid.RECIPE_INGREDIENTS_SETS`` on top of
+    it, and the recipe at ``updates_per_step=2``."""
+    from qbins.study.grid import _RECIPE, RECIPE_INGREDIENTS_SETS
+
+    out = {"sac": ("sac", {}), "recipe (sac_ce_recipe)": ("sac_ce", dict(_RECIPE))}
+    out.update({f"recipe+{k}": ("sac_ce", dict(_RECIPE, **v)) for k, v in RECIPE_INGREDIENTS_SETS.items()})
+    out["recipe+updates_per_step=2"] = ("sac_ce", dict(_RECIPE, updates_per_step=2))
+    return out
 
 
 def _median_time(fn, n: int, repeats: int) -> float:
@@ -63,7 +78,9 @@ def main() -> None:
     p.add_argument("--n", type=int, default=300)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--variants", choices=("recipe", "level"), default="recipe")
     args = p.parse_args()
+    variants = VARIANTS if args.variants == "recipe" else level_variants()
     torch.set_num_threads(1)
     env = make_env("HalfCheetah-v4", seed=0)
     obs, _ = env.reset(seed=0)
@@ -83,10 +100,10 @@ def main() -> None:
     print("| variant | act ms | statistics ms | prepare ms | update ms | learning step ms | ingredients % |")
     print("|---|---|---|---|---|---|---|")
     base = None
-    for name, (agent_name, sets) in VARIANTS.items():
+    for name, (agent_name, sets) in variants.items():
         cfg = qbins.make_config(agent_name, "HalfCheetah-v4", compile=args.compile, **sets)
         agent = build_agent(cfg, n_obs, n_act)
-        buf = ReplayBuffer(10_000, n_obs, n_act, cfg.gamma)
+        buf = ReplayBuffer(10_000, n_obs, n_act, cfg.gamma, n_step=cfg.n_step)
         for _ in range(10_000):
             buf.add(rng.normal(size=n_obs), rng.uniform(-1, 1, n_act), rng.normal(), rng.normal(size=n_obs), False)
             agent.observe(rng.normal(size=n_obs))
@@ -101,6 +118,7 @@ def main() -> None:
         act_s, stats_s, prep_s, upd_s = _pieces(agent, buf, batch, x, g, args.n, args.repeats)
         uses = agent.obs_normaliser is not None or agent.reward_scaler is not None
         ingredient = (stats_s + prep_s) if uses else 0.0  # what the ingredients add to a step
+        upd_s *= cfg.updates_per_step  # a learning step pays every update of its env step
         step = env_s + act_s + upd_s + (stats_s if uses else 0.0)  # update() already includes prepare()
         base = base or step
         print(

@@ -138,6 +138,14 @@ class Config:
     )
     critic_init_value: float | None = _f(None, "centre of the neutral start (None: 0, clamped into the support)")
     layer_norm: bool = _f(False, "LayerNorm before every hidden ReLU of every MLP (actor and critics)")
+    crossq: bool = _f(
+        False,
+        "CrossQ (Bhatt et al. 2024), behind a SAC actor: BatchRenorm before every critic Linear (instead of "
+        "LayerNorm there), no target network, and (s, a) and (s', a') through one joint training-mode pass",
+    )
+    renorm_warmup: int = _f(
+        100_000, "crossq: critic updates during which BatchRenorm is plain BatchNorm (r = 1, d = 0; CrossQ: 100,000)"
+    )
     support: Support = _f(
         "fixed",
         "categorical support: fixed ([v_min, v_max]), auto (set from the warm-up's returns) or scaled "
@@ -182,11 +190,28 @@ class Config:
             raise QbinsError(f"wandb={self.wandb!r} is invalid: a W&B project name cannot contain {' '.join(bad)}")
         if not 0 <= self.seed <= MAX_SEED:
             raise QbinsError(f"seed={self.seed} is invalid: allowed 0 <= seed <= {MAX_SEED} (2**32 - 1)")
-        positive = ["batch_size", "buffer_size", "eval_episodes", "policy_delay", "n_critics", "updates_per_step", "n_step"]
+        positive = [
+            "batch_size",
+            "buffer_size",
+            "eval_episodes",
+            "policy_delay",
+            "n_critics",
+            "updates_per_step",
+            "n_step",
+        ]
         for name in positive:
             if getattr(self, name) <= 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
-        for name in ["steps", "episodes", "warmup_steps", "eval_every", "test_episodes", "q_episodes", "threads"]:
+        for name in [
+            "steps",
+            "episodes",
+            "warmup_steps",
+            "eval_every",
+            "test_episodes",
+            "q_episodes",
+            "threads",
+            "renorm_warmup",
+        ]:
             if getattr(self, name) < 0:
                 raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
         if self.checkpoint_every < 0:

@@ -26,7 +26,44 @@ def _bound(y: Tensor, lower_bound: Tensor | None) -> Tensor:
     return y if lower_bound is None else torch.maximum(y, lower_bound)
 
 
-class ScalarCritic(nn.Module):
+class Critic(nn.Module):
+    """What every critic shares: its ``net`` (an ``EnsembleMLP`` over [s, a]) and the TD target and
+    loss computed from that network's output (``target_from``, ``loss_from``), so that one forward
+    pass can serve both (``joint_loss``)."""
+
+    net: EnsembleMLP
+
+    def out(self, obs: Tensor, act: Tensor, stats: list | None = None) -> Tensor:
+        return self.net(torch.cat([obs, act], -1), stats)  # (E, B, O)
+
+    @torch.no_grad()
+    def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Any:
+        """The TD target at (s', a') (called on the target network)."""
+        return self.target_from(self.out(next_obs, next_act), reward, terminated, gamma, lower_bound, next_bonus)
+
+    def loss(self, obs, act, target) -> tuple[Tensor, dict[str, Tensor]]:
+        return self.loss_from(self.out(obs, act), target)
+
+    def joint_loss(self, obs, act, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None):
+        """CrossQ's critic loss (Bhatt et al. 2024, eq. 4): (s, a) and (s', a') through one
+        training-mode pass of the online network, so that its BatchRenorm layers normalise both
+        halves with the statistics of their mixture; the target comes from the (s', a') half,
+        stop-gradient, with no target network. Returns ``(loss, metrics, stats)``: ``stats`` the
+        pass's batch statistics, for ``net.track`` after the step."""
+        stats: list = []
+        b = obs.shape[0]
+        x = torch.cat([torch.cat([obs, act], -1), torch.cat([next_obs, next_act], -1)], 0)  # (2B, O + A)
+        out = self.net(x, stats)  # (E, 2B, O)
+        with torch.no_grad():
+            target = self.target_from(out[:, b:].detach(), reward, terminated, gamma, lower_bound, next_bonus)
+        loss, metrics = self.loss_from(out[:, :b], target)
+        return loss, metrics, stats
+
+    def track(self, stats) -> None:
+        self.net.track(stats)
+
+
+class ScalarCritic(Critic):
     """E scalar Q-networks (SAC, TD3): MSE to min_j Q_target_j, as in Fujimoto et al. 2018."""
 
     def __init__(
@@ -37,27 +74,31 @@ class ScalarCritic(nn.Module):
         members: int = 2,
         actor_reduce: Literal["first", "min"] = "first",
         layer_norm: bool = False,
+        **renorm,
     ):
         super().__init__()
-        self.net = EnsembleMLP(members, obs_dim + act_dim, 1, hidden, layer_norm)
+        self.net = EnsembleMLP(members, obs_dim + act_dim, 1, hidden, layer_norm, **renorm)
         self.actor_reduce = actor_reduce
 
+    @staticmethod
+    def _q(out: Tensor) -> Tensor:
+        return out.squeeze(-1).float()  # (E, B); float32 under bf16 autocast
+
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
-        return self.net(torch.cat([obs, act], -1)).squeeze(-1).float()  # (E, B); float32 under bf16 autocast
+        return self._q(self.out(obs, act))
 
     def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
         q = self(obs, act)
         return q[0] if self.actor_reduce == "first" else q.min(0).values
 
-    @torch.no_grad()
-    def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Tensor:
-        next_q = self(next_obs, next_act).min(0).values  # (B,)
+    def target_from(self, out, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Tensor:
+        next_q = self._q(out).min(0).values  # (B,)
         if next_bonus is not None:
             next_q = next_q + next_bonus
         return _bound(_bootstrap(reward, terminated, gamma, next_q), lower_bound)
 
-    def loss(self, obs, act, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        q = self(obs, act)  # (E, B)
+    def loss_from(self, out: Tensor, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        q = self._q(out)  # (E, B)
         loss = 0.5 * F.mse_loss(q, target.expand_as(q), reduction="none").mean(1).sum()
         return loss, {"q_mean": q.mean().detach(), "target_q_mean": target.mean()}
 
@@ -71,7 +112,7 @@ class ScalarCritic(nn.Module):
         last.bias.fill_(0.0 if value is None else float(value))
 
 
-class CategoricalCritic(nn.Module):
+class CategoricalCritic(Critic):
     """Classification critic: E members (1, or 2 for twin critics) of K logits over fixed atoms.
 
     Targets (``target``): ``c51`` projects the Bellman-shifted next distribution r + gamma z
@@ -98,17 +139,18 @@ class CategoricalCritic(nn.Module):
         members: int = 1,
         twin_reduce: str = "min",
         layer_norm: bool = False,
+        **renorm,
     ):
         super().__init__()
         if members not in (1, 2):
             raise QbinsError(f"n_critics={members} is invalid for a categorical critic: allowed 1, 2")
-        self.net = EnsembleMLP(members, obs_dim + act_dim, num_atoms, hidden, layer_norm)
+        self.net = EnsembleMLP(members, obs_dim + act_dim, num_atoms, hidden, layer_norm, **renorm)
         self.register_buffer("atoms", cat.support(v_min, v_max, num_atoms))
         self.loss_name, self.target_kind, self.sigma_ratio = loss, target, sigma_ratio
         self.members, self.twin_reduce = members, twin_reduce
 
     def all_logits(self, obs: Tensor, act: Tensor) -> Tensor:
-        return self.net(torch.cat([obs, act], -1)).float()  # (E, B, K), float32 under bf16 autocast
+        return self.out(obs, act).float()  # (E, B, K), float32 under bf16 autocast
 
     def _combine(self, probs: Tensor) -> Tensor:
         """(E, B, K) member distributions -> (B, K) combined one (twin min / mean)."""
@@ -131,9 +173,8 @@ class CategoricalCritic(nn.Module):
     def dz(self) -> Tensor:
         return (self.atoms[-1] - self.atoms[0]) / (self.atoms.shape[0] - 1)
 
-    @torch.no_grad()
-    def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Tensor:
-        next_probs = self.probs(next_obs, next_act)  # (B, K)
+    def target_from(self, out, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Tensor:
+        next_probs = self._combine(torch.softmax(out.float(), -1))  # (B, K)
         if self.target_kind == "c51" and self.loss_name != "mse":  # the bonus shifts every atom of the next one
             return cat.project(next_probs, reward, terminated, gamma, self.atoms, lower_bound, next_bonus)
         next_value = (next_probs * self.atoms).sum(-1)  # (B,)
@@ -155,11 +196,11 @@ class CategoricalCritic(nn.Module):
             return cat.hellinger(logits, target)
         return cat.wasserstein(logits, target, self.atoms)
 
-    def loss(self, obs, act, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss_from(self, out: Tensor, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Sum over members of the batch mean of the distribution loss; ``loss="mse"``: of
         0.5 (E_p[Z] - y)^2 with ``target`` the scalar y (B,), as ``ScalarCritic.loss`` (an ablation:
         the same network and start, regressed)."""
-        logits = self.all_logits(obs, act)  # (E, B, K)
+        logits = out.float()  # (E, B, K)
         probs = self._combine(torch.softmax(logits.detach(), -1))  # (B, K)
         mse = self.loss_name == "mse"
         metrics = {
@@ -190,37 +231,41 @@ class CategoricalCritic(nn.Module):
         last.bias.copy_(torch.log(p / p.sum()).expand_as(last.bias))
 
 
-class GaussianCritic(nn.Module):
+class GaussianCritic(Critic):
     """CTD4 (Valencia et al. 2024): N critics, each N(mu, sigma) from separate mu and sigma MLPs.
 
     Members 0..N-1 of one ensemble are the mu heads, N..2N-1 the sigma heads
     (sigma = softplus(.) + 1e-6). Fusion: sequential Kalman (``qbins.functional.gaussian.fuse``).
     """
 
-    def __init__(self, obs_dim, act_dim, hidden, members: int = 3, fusion: str = "interpolated", layer_norm=False):
+    def __init__(
+        self, obs_dim, act_dim, hidden, members: int = 3, fusion: str = "interpolated", layer_norm=False, **renorm
+    ):
         super().__init__()
         self.n = members
-        self.net = EnsembleMLP(2 * members, obs_dim + act_dim, 1, hidden, layer_norm)
+        self.net = EnsembleMLP(2 * members, obs_dim + act_dim, 1, hidden, layer_norm, **renorm)
         self.fusion = fusion
 
-    def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
-        out = self.net(torch.cat([obs, act], -1)).squeeze(-1).float()  # (2N, B)
+    def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        out = out.squeeze(-1).float()  # (2N, B)
         return out[: self.n], F.softplus(out[self.n :]) + 1e-6  # (N, B), (N, B)
+
+    def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
+        return self._split(self.out(obs, act))
 
     def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
         return fuse(*self(obs, act), method=self.fusion)[0]
 
-    @torch.no_grad()
-    def target(self, next_obs, next_act, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Any:
-        mu, sigma = fuse(*self(next_obs, next_act), method=self.fusion)
+    def target_from(self, out, reward, terminated, gamma, lower_bound=None, next_bonus=None) -> Any:
+        mu, sigma = fuse(*self._split(out), method=self.fusion)
         if next_bonus is not None:  # shifts the fused mean; the spread is unchanged
             mu = mu + next_bonus
         mu_t = _bound(_bootstrap(reward, terminated, gamma, mu), lower_bound)
         return mu_t, gamma * sigma  # sigma_T is not masked by done (as in the CTD4 code)
 
-    def loss(self, obs, act, target) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss_from(self, out: Tensor, target) -> tuple[Tensor, dict[str, Tensor]]:
         mu_t, sigma_t = target
-        mu, sigma = self(obs, act)  # (N, B)
+        mu, sigma = self._split(out)  # (N, B)
         loss = gaussian_kl(mu, sigma, mu_t, sigma_t).mean(1).sum()
         with torch.no_grad():
             fused_sigma = fuse(mu, sigma, method=self.fusion)[1].mean()

@@ -38,26 +38,92 @@ class EnsembleLayerNorm(nn.Module):
         return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
 
 
+RENORM_MOMENTUM, RENORM_EPS, RENORM_RMAX, RENORM_DMAX = 0.01, 1e-3, 3.0, 5.0  # CrossQ's BatchRenorm
+
+
+class EnsembleBatchRenorm(nn.Module):
+    """Batch Renormalization (Ioffe 2017, Alg. 1) over the batch axis of each member: (E, B, H).
+
+    Training (``stats`` a list): x_hat = (x - mu_B) / sigma_B * r + d, r = sg(clip(sigma_B / sigma,
+    1/3, 3)), d = sg(clip((mu_B - mu) / sigma, -5, 5)), sigma_B = sqrt(var_B + eps) and mu, sigma the
+    running statistics; r = 1, d = 0 (BatchNorm) for the first ``warmup`` training passes. The batch's
+    (mu_B, var_B) are appended to ``stats`` and reach the running statistics only through ``track``
+    (pure: no buffer is written in the forward, so it runs under ``torch.func.grad`` and ``vmap``).
+    Evaluation: (x - mu) / sigma. Then the per-member affine y = gamma x_hat + beta."""
+
+    def __init__(self, members: int, features: int, warmup: int = 100_000):
+        super().__init__()
+        self.warmup = warmup
+        self.weight = nn.Parameter(torch.ones(members, 1, features))
+        self.bias = nn.Parameter(torch.zeros(members, 1, features))
+        self.register_buffer("running_mean", torch.zeros(members, 1, features))
+        self.register_buffer("running_var", torch.ones(members, 1, features))
+        self.register_buffer("steps", torch.zeros((), dtype=torch.float32))
+
+    def forward(self, x: Tensor, stats: list | None = None) -> Tensor:
+        sigma = (self.running_var + RENORM_EPS).sqrt()  # (E, 1, H)
+        if stats is None:
+            return (x - self.running_mean) / sigma * self.weight + self.bias
+        mean, var = x.mean(1, keepdim=True), x.var(1, keepdim=True, unbiased=False)  # (E, 1, H)
+        sigma_b = (var + RENORM_EPS).sqrt()
+        on = self.steps >= self.warmup  # a tensor: no host sync
+        r = torch.where(on, (sigma_b.detach() / sigma).clamp(1 / RENORM_RMAX, RENORM_RMAX), 1.0)
+        d = torch.where(on, ((mean.detach() - self.running_mean) / sigma).clamp(-RENORM_DMAX, RENORM_DMAX), 0.0)
+        stats.append((mean.detach(), var.detach()))
+        return ((x - mean) / sigma_b * r + d) * self.weight + self.bias
+
+    @torch.no_grad()
+    def track(self, mean: Tensor, var: Tensor) -> None:
+        """Move the running statistics towards a training pass's (momentum 0.01) and count it."""
+        self.running_mean.copy_(torch.lerp(self.running_mean, mean, RENORM_MOMENTUM))
+        self.running_var.copy_(torch.lerp(self.running_var, var, RENORM_MOMENTUM))
+        self.steps.copy_(self.steps + 1.0)
+
+
 class EnsembleMLP(nn.Module):
     """E MLPs with ReLU hidden layers evaluated together: (B, I) or (E, B, I) -> (E, B, O).
 
-    ``layer_norm``: Linear -> LayerNorm -> ReLU in every hidden layer (as SimbaV2, BRC, FastTD3)."""
+    ``layer_norm``: Linear -> LayerNorm -> ReLU in every hidden layer (as SimbaV2, BRC, FastTD3).
+    ``batch_renorm`` (CrossQ): BatchRenorm before every Linear, on the input and on each hidden
+    ReLU's output (instead of LayerNorm); ``forward(x, stats)`` with a list runs it in training mode
+    and collects each layer's batch statistics, which ``track`` then adds to the running ones."""
 
-    def __init__(self, members: int, in_features: int, out_features: int, hidden: Sequence[int], layer_norm=False):
+    def __init__(
+        self,
+        members: int,
+        in_features: int,
+        out_features: int,
+        hidden: Sequence[int],
+        layer_norm=False,
+        batch_renorm: bool = False,
+        renorm_warmup: int = 100_000,
+    ):
         super().__init__()
         self.members = members
         sizes = [in_features, *hidden, out_features]
         self.layers = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
-        self.norms = nn.ModuleList(EnsembleLayerNorm(members, h) for h in hidden) if layer_norm else None
+        norms = layer_norm and not batch_renorm
+        self.norms = nn.ModuleList(EnsembleLayerNorm(members, h) for h in hidden) if norms else None
+        self.renorms = (
+            nn.ModuleList(EnsembleBatchRenorm(members, h, renorm_warmup) for h in sizes[:-1]) if batch_renorm else None
+        )
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, stats: list | None = None) -> Tensor:
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.members, -1, -1)  # (E, B, I)
         for i, layer in enumerate(self.layers):
+            if self.renorms is not None:
+                x = self.renorms[i](x, stats)
             x = layer(x)
             if i < len(self.layers) - 1:
                 x = torch.relu(x if self.norms is None else self.norms[i](x))
         return x
+
+    @torch.no_grad()
+    def track(self, stats: Sequence[tuple[Tensor, Tensor]]) -> None:
+        """Add one training pass's batch statistics (``forward(x, stats)``) to the running ones."""
+        for norm, (mean, var) in zip(self.renorms or (), stats):
+            norm.track(mean, var)
 
 
 def run(module: nn.Module, x: Tensor) -> Tensor:

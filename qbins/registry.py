@@ -26,7 +26,7 @@ CATEGORICAL_KEYS = frozenset(
 INIT_KEYS = frozenset({"critic_init", "critic_init_value"})
 GAUSSIAN_KEYS = frozenset({"fusion"})
 DETERMINISTIC_KEYS = frozenset({"exploration", "exploration_noise", "target_noise", "noise_clip"})
-SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy", "target_entropy_scale"})
+SAC_KEYS = frozenset({"alpha_lr", "init_alpha", "target_entropy", "target_entropy_scale", "crossq", "renorm_warmup"})
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,8 @@ class AgentSpec:
                 "target_entropy_scale": cfg.target_entropy is not None,
                 "noise_clip": cfg.target_noise == 0,
                 "reward_g_max": cfg.support != "scaled" and cfg.reward_scale != "auto",
+                "renorm_warmup": not cfg.crossq,
+                "tau": cfg.crossq and self.actor == "sac",  # no critic target network to average
             }
             return not off.get(key, False)
         return True

@@ -58,7 +58,7 @@ def test_twin_min_takes_the_smaller_mean_critics_target_per_sample(monkeypatch):
     p0 = torch.tensor([[0.0, 0, 0, 0.5, 0.5], [0.5, 0.5, 0, 0, 0]])  # member 0: high mean, then low mean
     p1 = torch.tensor([[0.2, 0.2, 0.2, 0.2, 0.2], [0.2, 0.2, 0.2, 0.2, 0.2]])  # member 1: mean 2 on both
     logits = torch.log(torch.stack([p0, p1]).clamp_min(1e-12))  # (E, B, K)
-    monkeypatch.setattr(c, "all_logits", lambda obs, act: logits)
+    monkeypatch.setattr(c, "out", lambda obs, act, stats=None: logits)  # the network's output
     obs, act = torch.zeros(2, 3), torch.zeros(2, 1)
     r, d = torch.zeros(2), torch.zeros(2)
     target = c.target(obs, act, r, d, 1.0)  # r = 0, gamma = 1: projection is the identity
@@ -66,7 +66,7 @@ def test_twin_min_takes_the_smaller_mean_critics_target_per_sample(monkeypatch):
     torch.testing.assert_close(target, project(expected, r, d, 1.0, c.atoms), atol=1e-6, rtol=0)
     torch.testing.assert_close(c.q_value(obs, act), torch.tensor([2.0, 0.5]), atol=1e-5, rtol=0)
     mean = _critic(reduce="mean")
-    monkeypatch.setattr(mean, "all_logits", lambda obs, act: logits)
+    monkeypatch.setattr(mean, "out", lambda obs, act, stats=None: logits)
     torch.testing.assert_close(mean.target(obs, act, r, d, 1.0), (p0 + p1) / 2, atol=1e-6, rtol=0)
 
 

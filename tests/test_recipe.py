@@ -308,7 +308,7 @@ def test_without_the_ingredients_an_agent_keeps_no_statistics_and_prepares_nothi
     assert not {"obs_mean", "obs_std", "value_scale"} & set(agent.state_dict())  # older checkpoints load as before
     batch = _raw_batch()
     out = agent.prepare(batch)
-    assert all(torch.equal(a, b) for a, b in zip(out, batch))
+    assert all(a is b if a is None else torch.equal(a, b) for a, b in zip(out, batch))
     metrics = {"q_mean": torch.tensor(2.0), "target_q_mean": torch.tensor(-1.0)}
     assert agent.task_units(metrics) == metrics
 
@@ -395,3 +395,14 @@ def test_scaled_rewards_start_sacs_temperature_at_a_hundredth():
     assert resolve("sac", "Hopper-v4", {"reward_scale": "auto"}).init_alpha == 0.01
     assert resolve("sac_ce", "Hopper-v4", {"support": "scaled", "init_alpha": 1.0}).init_alpha == 1.0  # the user's
     assert resolve("sac_ce", "Hopper-v4").init_alpha == 1.0 and resolve("sac", "Hopper-v4").init_alpha == 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "ingredient", [dict(crossq=True), dict(n_step=3), dict(tau=0.01, policy_delay=2, lr_end_scale=0.5)], ids=str
+)
+def test_the_recipe_with_each_cheap_ingredient_learns_pendulum(ingredient):
+    # the ingredients of the best one-update-per-step agents (docs/mujoco.md), each on the recipe
+    sets = dict(support="scaled", obs_norm=True, gamma="auto", test_episodes=20, eval_every=0, **ingredient)
+    run = qbins.train("sac_ce", "Pendulum-v1", seed=1, steps=10_000, **sets)
+    assert run.summary["eval_return_mean"] >= -250, run.summary

@@ -40,23 +40,30 @@ def _categorical(cfg: Config, obs_dim: int, act_dim: int) -> CategoricalCritic:
         members=cfg.n_critics,
         twin_reduce=cfg.twin_reduce,
         layer_norm=cfg.layer_norm,
+        **_renorm(cfg),
     )
     if cfg.critic_init == "neutral":
         critic.init_neutral(cfg.critic_init_value)
     return critic
 
 
+def _renorm(cfg: Config) -> dict:
+    """CrossQ's BatchRenorm critic, behind a SAC actor (the only one that drops its target network)."""
+    crossq = cfg.crossq and get_agent_spec(cfg.agent).actor == "sac"
+    return {"batch_renorm": True, "renorm_warmup": cfg.renorm_warmup} if crossq else {}
+
+
 def _scalar(cfg: Config, obs_dim: int, act_dim: int) -> ScalarCritic:
     # the actor maximises Q_1 behind a deterministic actor (TD3), min_j Q_j behind SAC's
     reduce = "first" if get_agent_spec(cfg.agent).actor == "deterministic" else "min"
-    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, reduce, cfg.layer_norm)
+    critic = ScalarCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, reduce, cfg.layer_norm, **_renorm(cfg))
     if cfg.critic_init == "neutral":
         critic.init_neutral(cfg.critic_init_value)
     return critic
 
 
 def _gaussian(cfg: Config, obs_dim: int, act_dim: int) -> GaussianCritic:
-    return GaussianCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, cfg.fusion, layer_norm=cfg.layer_norm)
+    return GaussianCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics, cfg.fusion, cfg.layer_norm, **_renorm(cfg))
 
 
 # An agent is an actor family's update rule over a critic component: any pair composes.

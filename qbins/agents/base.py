@@ -87,7 +87,8 @@ class Agent(nn.Module):
         self.critic.set_support(v_min, v_max)
         if self.cfg.critic_init == "neutral":  # re-centre the (still untrained) output on the new atoms
             self.critic.init_neutral(self.cfg.critic_init_value, shrink=False)
-        self.critic_target.load_state_dict(self.critic.state_dict())
+        if self.critic_target is not None:  # CrossQ has none
+            self.critic_target.load_state_dict(self.critic.state_dict())
 
     def discount(self, batch: Batch) -> float | Tensor:
         """The bootstrap's discount: gamma, or an n-step batch's gamma^m per sample, (B,)."""
@@ -97,7 +98,7 @@ class Agent(nn.Module):
         """The TD target's lower bound for ``batch``, in the networks' units ('vmin': a categorical
         critic's lowest atom; for other critics ``v_min``, given in task units, divided by the reward
         scale of the moment as the rewards are)."""
-        atoms = getattr(self.critic_target, "atoms", None)
+        atoms = getattr(self.critic if self.critic_target is None else self.critic_target, "atoms", None)
         bound = lower_bound_tensor(self.cfg, batch, None if atoms is None else atoms[0])
         if atoms is None and self.reward_scaler is not None and self.cfg.lower_bound == "vmin":
             bound = bound / self.value_scale

@@ -80,8 +80,11 @@ class Layout:
         self.targets = {
             m: [(f"{m}_target.{n[len(m) + 1 :]}", n) for n in self.opt_params.get(f"{m}_opt", ())]
             for m in ("critic", "actor")
+            if getattr(agent, f"{m}_target", None) is not None  # CrossQ: no critic target
         }
         paths = ("_target", "critic.loss", "critic.q_value", "actor", "actor.sample")
+        if agent.cfg.crossq:
+            paths += ("_target_inputs", "critic.joint_loss", "critic.track")
         self.methods = {p: _Method(agent, p) for p in paths}
 
     def tensors(self, agent: nn.Module) -> dict[str, Tensor]:
@@ -128,7 +131,7 @@ class Layout:
 
     def polyak(self, T: dict[str, Tensor], online: str, tau: float) -> None:
         """theta_target <- (1 - tau) theta_target + tau theta_online, for ``<online>_target``."""
-        for target, n in self.targets[online]:
+        for target, n in self.targets.get(online, ()):
             t = T[target]
             t.copy_(torch.lerp(t, T[n], tau)) if self.batched else t.lerp_(T[n], tau)
 
@@ -181,20 +184,28 @@ def sac_step(L: Layout, tau: float, T, *fields_eps, do_actor=True):
             alpha_loss = -(log_alpha * (log_prob + a.target_entropy)).mean()
             L.adam(T, "alpha_opt", {"log_alpha": alpha_grad})
         alpha = log_alpha.exp()
-        target = L.call(T, "_target", batch, alpha, eps_next, eps_mid)
+        if a.cfg.crossq:  # the target comes from the online critic's joint pass (Critic.joint_loss)
+            inputs = L.call(T, "_target_inputs", batch, alpha, eps_next, eps_mid)
+        else:
+            target = L.call(T, "_target", batch, alpha, eps_next, eps_mid)
 
     def critic_objective(wrt):
+        if a.cfg.crossq:
+            loss, metrics, stats = L.objective("critic.joint_loss", wrt, T, obs, act, *inputs)
+            return loss, (loss.detach(), metrics, stats)
         loss, metrics = L.objective("critic.loss", wrt, T, obs, act, target)
-        return loss, (loss.detach(), metrics)
+        return loss, (loss.detach(), metrics, ())
 
     def actor_objective(wrt):
         act_pi, lp = L.objective("actor.sample", wrt, T, obs, eps_pi)
         loss = (alpha * lp - L.objective("critic.q_value", {}, T, obs, act_pi)).mean()
         return loss, loss.detach()
 
-    grads, (loss, metrics) = grad(critic_objective, has_aux=True)(L.params(T, "critic_opt"))
+    grads, (loss, metrics, stats) = grad(critic_objective, has_aux=True)(L.params(T, "critic_opt"))
     with torch.no_grad():
         L.adam(T, "critic_opt", grads)
+        if stats:
+            L.call(T, "critic.track", stats)
     if not do_actor:
         with torch.no_grad():
             L.polyak(T, "critic", tau)

@@ -30,7 +30,7 @@ class SACAgent(Agent):
         super().__init__(cfg, obs_dim, act_dim)
         self.actor = SquashedGaussianActor(obs_dim, act_dim, cfg.hidden, cfg.layer_norm)
         self.critic = critic
-        self.critic_target = frozen_copy(critic)
+        self.critic_target = None if cfg.crossq else frozen_copy(critic)  # CrossQ: no target network
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
         scale = cfg.target_entropy_scale
         self.target_entropy = -scale * float(act_dim) if cfg.target_entropy is None else cfg.target_entropy
@@ -46,18 +46,18 @@ class SACAgent(Agent):
     def alpha_loss(self, log_prob: Tensor) -> Tensor:
         return -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
 
-    def _target(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None, eps_mid: Tensor | None = None):
+    def _target_inputs(
+        self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None, eps_mid: Tensor | None = None
+    ) -> tuple:
+        """What a critic's TD target takes: (s', a' ~ pi(s'), the soft reward, d, the discount, the
+        lower bound, the next entropy bonus -alpha log pi(a'|s'))."""
         next_act, next_log_prob = self.actor.sample(batch.next_obs, eps_next)
         bound = self.lower_bound(batch)
-        return self.critic_target.target(
-            batch.next_obs,
-            next_act,
-            self.soft_reward(batch, alpha, eps_mid),
-            batch.terminated,
-            self.discount(batch),
-            bound,
-            next_bonus=-alpha * next_log_prob,
-        )
+        reward = self.soft_reward(batch, alpha, eps_mid)
+        return batch.next_obs, next_act, reward, batch.terminated, self.discount(batch), bound, -alpha * next_log_prob
+
+    def _target(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None, eps_mid: Tensor | None = None):
+        return self.critic_target.target(*self._target_inputs(batch, alpha, eps_next, eps_mid))
 
     def soft_reward(self, batch: Batch, alpha: Tensor, eps_mid: Tensor | None = None) -> Tensor:
         """The reward part of the soft TD target: r, or an n-step return with the entropy bonus of
@@ -72,8 +72,15 @@ class SACAgent(Agent):
         return batch.reward - alpha * (batch.mid_weight * log_prob.reshape(b, k)).sum(1)
 
     def critic_loss(self, batch: Batch, alpha: Tensor, eps_next: Tensor | None = None, eps_mid: Tensor | None = None):
+        """``(loss, metrics)``; with ``crossq`` ``(loss, metrics, stats)`` of the online critic's joint
+        pass (``Critic.joint_loss``), whose statistics ``critic.track`` adds after the step."""
         with torch.no_grad():
-            target = self._target(batch, alpha, eps_next, eps_mid)
+            if self.cfg.crossq:
+                inputs = self._target_inputs(batch, alpha, eps_next, eps_mid)
+            else:
+                target = self._target(batch, alpha, eps_next, eps_mid)
+        if self.cfg.crossq:
+            return self.critic.joint_loss(batch.obs, batch.act, *inputs)
         return self.critic.loss(batch.obs, batch.act, target)
 
     def actor_loss(self, obs: Tensor, act: Tensor, log_prob: Tensor, alpha: Tensor) -> Tensor:
@@ -99,7 +106,9 @@ class SACAgent(Agent):
         batch = self.prepare(batch)
         do_actor = self.n_updates % self.cfg.policy_delay == 0
         eps_pi, eps_next = torch.randn_like(batch.act), torch.randn_like(batch.act)
-        eps_mid = None if batch.mid_obs is None else batch.act.new_empty(*batch.mid_obs.shape[:2], self.act_dim).normal_()
+        eps_mid = (
+            None if batch.mid_obs is None else batch.act.new_empty(*batch.mid_obs.shape[:2], self.act_dim).normal_()
+        )
         return (*batch, eps_pi, eps_next, eps_mid), do_actor
 
     def _update(self, batch: Batch) -> dict[str, Tensor]:
@@ -115,19 +124,21 @@ class SACAgent(Agent):
             self.alpha_opt.step()
         alpha = self.log_alpha.detach().exp()
 
-        loss, metrics = self.critic_loss(batch, alpha, eps_next, eps_mid)
+        loss, metrics, *stats = self.critic_loss(batch, alpha, eps_next, eps_mid)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
+        if stats:  # CrossQ: the joint pass's batch statistics join the running ones
+            self.critic.track(stats[0])
 
         if not do_actor:  # a delayed step: the critic and its target only
-            polyak_update(self.critic, self.critic_target, self.cfg.tau)
+            self._polyak()
             return {**metrics, "critic_loss": loss.detach(), "alpha": alpha}
         actor_loss = self.actor_loss(batch.obs, act, log_prob, alpha)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
-        polyak_update(self.critic, self.critic_target, self.cfg.tau)
+        self._polyak()
         metrics.update(
             critic_loss=loss.detach(),
             actor_loss=actor_loss.detach(),
@@ -136,6 +147,10 @@ class SACAgent(Agent):
             entropy=-log_prob.detach().mean(),
         )
         return metrics
+
+    def _polyak(self) -> None:
+        if self.critic_target is not None:
+            polyak_update(self.critic, self.critic_target, self.cfg.tau)
 
     def extra_state(self) -> dict:
         opts = {k: getattr(self, k).state_dict() for k in ("actor_opt", "critic_opt", "alpha_opt")}

@@ -170,6 +170,22 @@ RECIPE_ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
+# The cheap ingredients of the best one-update-per-step agents (docs/mujoco.md, "Level with the best
+# UTD-1 agents"), each alone on top of the chosen variant, and each one's matched MSE control (the same
+# ingredient with sac's critic): screening candidates of their own rule, not of the recipe's.
+RECIPE_INGREDIENTS_SETS: dict[str, dict[str, Any]] = {
+    "ent_half": dict(target_entropy_scale=0.5),  # SimbaV2, FlashSAC: a target entropy of -|A|/2
+    "crossq": dict(crossq=True),  # CrossQ: BatchRenorm critic, no target network, joint pass
+    "n3": dict(n_step=3),  # MR.Q: 3-step returns
+    "flash": dict(tau=0.01, policy_delay=2, lr_end_scale=0.5),  # FlashSAC's update schedule
+    "b512": dict(batch_size=512),
+}
+RECIPE_INGREDIENTS: dict[str, tuple[str, dict[str, Any]]] = {}
+for _name, _sets in RECIPE_INGREDIENTS_SETS.items():
+    RECIPE_INGREDIENTS[f"{_CHOSEN}_{_name}"] = ("sac_ce", dict(_RECIPE, **_sets))
+    RECIPE_INGREDIENTS[f"sac_ln_scaled_obs_gamma_{_name}"] = ("sac", matched_sets(dict(_RECIPE, **_sets)))
+
+
 # two updates per env step: every variant at 2, so that whichever the rule chooses runs beside its
 # control at 2 (``--labels CHOSEN_ups2 CONTROL_ups2``; as compute allows)
 RECIPE_UPS2_VARIANTS = {
@@ -221,7 +237,7 @@ STUDIES = {
     "critic": _critic,
     "losses": _losses,
     "timing": _timing,
-    "recipe": _variants({**RECIPE_VARIANTS, **RECIPE_ABLATIONS}),
+    "recipe": _variants({**RECIPE_VARIANTS, **RECIPE_ABLATIONS, **RECIPE_INGREDIENTS}),
     "recipe_ups2": _variants(RECIPE_UPS2_VARIANTS),
 }
 
