@@ -29,6 +29,7 @@ from qbins.analysis.recipe import (  # noqa: F401 (the recipe screening's rule: 
     SELECTION_TIE,
     ablation_lines,
     fresh_verdict_lines,
+    ingredient_lines,
     matched_control,
     reachable_iqm,
     recipe_candidates,
@@ -189,6 +190,7 @@ def _aggregate_lines(ours: pd.DataFrame, meta: dict, reference: dict[str, float]
             lines += fresh_verdict_lines(ours, scores, chosen)
             if (set(ABLATION_LABELS.values()) - {chosen, ABLATION_LABELS["M"]}) & set(ours.label):
                 lines += ablation_lines(ours, scores)
+    lines += ingredient_lines(scores)
     for other in ("sac", "td3"):
         if "ce_plus" in mats and other in mats:
             p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])

@@ -272,3 +272,104 @@ def fresh_verdict_lines(ours: pd.DataFrame, scores: pd.DataFrame, chosen: str = 
     else:
         lines.append(f"P({chosen} > {control}) on fresh seeds: not yet ({AGGREGATE_MIN_SEEDS} seeds on every task).")
     return lines
+
+
+# The cheap ingredients of the best UTD-1 agents (docs/mujoco.md, "Level with the best UTD-1 agents"):
+# the screening's selection rule, written before its runs.
+INGREDIENT_TASKS = ("HalfCheetah", "Walker2d")
+INGREDIENT_SEEDS = (1, 2)
+INGREDIENT_EXTRA_SEED = 3  # where a task's two seeds disagree in sign
+INGREDIENT_MARGIN = 0.05  # a gain in normalised score (random 0, published SAC at 1M 1)
+INGREDIENT_COST_LIMIT = 1.5  # above this multiple of the recipe's step, an ingredient must beat two updates
+UPS2_LABEL = f"{ABLATION_LABELS['C']}_ups2"
+
+
+def ingredient_labels() -> list[str]:
+    from qbins.study.grid import RECIPE_INGREDIENTS_SETS
+
+    return [f"{ABLATION_LABELS['C']}_{name}" for name in RECIPE_INGREDIENTS_SETS]
+
+
+def ingredient_gain(scores: pd.DataFrame, label: str, base: str = ABLATION_LABELS["C"]) -> tuple[dict, list[str]]:
+    """``label``'s gain over ``base`` on normalised ``scores``, paired by (task, seed), under the
+    screening's seed rule: seeds 1-2 of each task, and seed 3 of a task whose two gains differ in
+    sign. Returns ``({task: [gains]}, missing)``, ``missing`` naming the runs the rule still needs."""
+    gains: dict[str, list[float]] = {}
+    missing: list[str] = []
+    for task in INGREDIENT_TASKS:
+        g = scores[scores.task == task]
+        d = [_paired_gain(g, task, label, base, s, missing) for s in INGREDIENT_SEEDS]
+        if None in d:
+            continue
+        if min(d) < 0 < max(d):  # the two seeds disagree: a third decides
+            extra = _paired_gain(g, task, label, base, INGREDIENT_EXTRA_SEED, missing)
+            if extra is None:
+                continue
+            d.append(extra)
+        gains[task] = d
+    return gains, missing
+
+
+def _paired_gain(g: pd.DataFrame, task: str, label: str, base: str, seed: int, missing: list[str]) -> float | None:
+    """``label``'s score minus ``base``'s at ``seed`` of one task's scores ``g``; None (and the
+    absent runs added to ``missing``) where either has not run."""
+    a = g[(g.label == label) & (g.seed == seed)].value
+    b = g[(g.label == base) & (g.seed == seed)].value
+    missing += [f"{lab} on {task} seed {seed}" for lab, v in ((label, a), (base, b)) if v.empty]
+    return None if a.empty or b.empty else float(a.iloc[0] - b.iloc[0])
+
+
+def read_ingredient(gains: dict[str, list[float]], cost: float | None, ups2_delta: float | None) -> tuple[float, str]:
+    """The screening's rule for one ingredient: (Delta, verdict). Delta is the mean gain over every
+    (task, seed) pair; it helps at Delta > 0.05 with a positive mean gain on each task; costing more
+    than 1.5x the recipe's learning step (``cost``, a ratio), it must also beat two updates per step."""
+    delta = float(np.mean([x for d in gains.values() for x in d]))
+    helps = delta > INGREDIENT_MARGIN and all(np.mean(d) > 0 for d in gains.values())
+    if not helps:
+        return delta, "does not help"
+    if cost is None:
+        return delta, "helps if its cost allows (cost per step not measured yet)"
+    if cost > INGREDIENT_COST_LIMIT:
+        if ups2_delta is None:
+            return delta, f"helps if it beats two updates per step (it costs {cost:.2f}x; those runs are missing)"
+        if delta <= ups2_delta:
+            return delta, f"does not help for its cost ({cost:.2f}x; two updates per step gain {ups2_delta:+.3f})"
+    return delta, "helps"
+
+
+def ingredient_lines(scores: pd.DataFrame, costs: dict[str, float] | None = None) -> list[str]:
+    """Markdown: the ingredient screening read by its rule (``costs``: each label's learning step as a
+    multiple of the recipe's, from docs/performance.md), then the order in which the ingredients that
+    help are combined. Empty when no ingredient ran."""
+    labels = [lab for lab in ingredient_labels() if lab in set(scores.label)]
+    if not labels:
+        return []
+    costs = costs or {}
+    lines = ["", "### The cheap ingredients: the screening (HalfCheetah and Walker2d, seeds 1-2)", ""]
+    ups2_gains, ups2_missing = ingredient_gain(scores, UPS2_LABEL)
+    ups2_delta = None if ups2_missing else float(np.mean([x for d in ups2_gains.values() for x in d]))
+    lines += ["| label | gains (per task, per seed) | Delta | cost | reading |", "|---|---|---|---|---|"]
+    helping = {}
+    waiting = []
+    for lab in labels:
+        gains, missing = ingredient_gain(scores, lab)
+        if missing:
+            waiting += missing
+            lines.append(f"| `{lab}` | not yet | | | |")
+            continue
+        delta, verdict = read_ingredient(gains, costs.get(lab), ups2_delta)
+        cells = "; ".join(f"{t} {', '.join(f'{x:+.3f}' for x in d)}" for t, d in gains.items())
+        cost = f"{costs[lab]:.2f}x" if lab in costs else "-"
+        lines.append(f"| `{lab}` | {cells} | {delta:+.3f} | {cost} | {verdict} |")
+        if verdict == "helps":
+            helping[lab] = delta
+    if ups2_delta is not None:
+        lines.append(f"| `{UPS2_LABEL}` (the reference) | | {ups2_delta:+.3f} | | |")
+    if waiting:
+        lines += ["", f"Not yet read: waiting for {', '.join(dict.fromkeys(waiting))}."]
+    elif helping:
+        order = sorted(helping, key=helping.get, reverse=True)
+        lines += ["", f"**Combination order (the rule): {', '.join(f'`{lab}`' for lab in order)}.**"]
+    else:
+        lines += ["", "**Reading (the rule): no ingredient helps; no verdict runs.**"]
+    return lines

@@ -1,0 +1,82 @@
+"""The cheap-ingredient screening's rule (docs/mujoco.md, "Level with the best UTD-1 agents") on
+hand-built normalised scores: paired gains, the third seed where two disagree, the cost clause."""
+
+import pandas as pd
+import pytest
+
+from qbins.analysis.recipe import (
+    UPS2_LABEL,
+    ingredient_gain,
+    ingredient_labels,
+    ingredient_lines,
+    read_ingredient,
+)
+
+C = "sac_ce_scaled_obs_gamma"
+N3, FLASH = f"{C}_n3", f"{C}_flash"
+
+
+def _scores(rows):
+    return pd.DataFrame(rows, columns=["task", "label", "seed", "value"])
+
+
+def _base(seeds=(1, 2, 3)):
+    return [(t, C, s, 1.0) for t in ("HalfCheetah", "Walker2d") for s in seeds]
+
+
+def test_every_ingredient_of_the_grid_is_screened():
+    assert ingredient_labels() == [f"{C}_{n}" for n in ("ent_half", "crossq", "n3", "flash", "b512")]
+
+
+def test_gains_are_paired_by_task_and_seed():
+    rows = _base() + [
+        ("HalfCheetah", N3, 1, 1.1),
+        ("HalfCheetah", N3, 2, 1.2),
+        ("Walker2d", N3, 1, 1.05),
+        ("Walker2d", N3, 2, 1.1),
+    ]
+    gains, missing = ingredient_gain(_scores(rows), N3)
+    assert not missing
+    assert gains["HalfCheetah"] == pytest.approx([0.1, 0.2]) and gains["Walker2d"] == pytest.approx([0.05, 0.1])
+    delta, verdict = read_ingredient(gains, None, None)
+    assert delta == pytest.approx(0.1125) and verdict.startswith("helps if its cost allows")
+    assert read_ingredient(gains, 1.2, None) == (pytest.approx(0.1125), "helps")
+    assert "beats two updates" in read_ingredient(gains, 2.0, None)[1]
+    assert read_ingredient(gains, 2.0, 0.2)[1].startswith("does not help for its cost")
+    assert read_ingredient(gains, 2.0, 0.1)[1] == "helps"
+
+
+def test_two_seeds_that_disagree_call_for_the_third():
+    rows = _base() + [
+        ("HalfCheetah", N3, 1, 1.3),
+        ("HalfCheetah", N3, 2, 0.9),  # +0.3 and -0.1: seed 3 decides
+        ("Walker2d", N3, 1, 1.1),
+        ("Walker2d", N3, 2, 1.1),
+    ]
+    gains, missing = ingredient_gain(_scores(rows), N3)
+    assert missing == [f"{N3} on HalfCheetah seed 3"] and "HalfCheetah" not in gains
+    gains, missing = ingredient_gain(_scores(rows + [("HalfCheetah", N3, 3, 1.0)]), N3)
+    assert not missing and gains["HalfCheetah"] == pytest.approx([0.3, -0.1, 0.0])
+
+
+def test_a_gain_on_one_task_only_does_not_help():
+    gains = {"HalfCheetah": [0.4, 0.3], "Walker2d": [-0.05, -0.02]}  # Delta 0.1575 > 0.05, Walker2d below
+    assert read_ingredient(gains, 1.0, None)[1] == "does not help"
+    assert read_ingredient({"HalfCheetah": [0.04, 0.05], "Walker2d": [0.05, 0.04]}, 1.0, None)[1] == "does not help"
+
+
+def test_the_lines_order_the_ingredients_that_help_and_wait_for_missing_runs():
+    rows = _base()
+    for lab, v in ((N3, 1.2), (FLASH, 1.4)):
+        rows += [(t, lab, s, v) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
+    lines = "\n".join(ingredient_lines(_scores(rows), costs={N3: 1.1, FLASH: 1.0}))
+    assert f"Combination order (the rule): `{FLASH}`, `{N3}`" in lines
+    rows_missing = [r for r in rows if not (r[1] == N3 and r[0] == "Walker2d" and r[2] == 2)]
+    lines = "\n".join(ingredient_lines(_scores(rows_missing)))
+    assert f"Not yet read: waiting for {N3} on Walker2d seed 2" in lines
+    worse = _base() + [(t, N3, s, 0.9) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
+    assert "no ingredient helps" in "\n".join(ingredient_lines(_scores(worse)))
+    ups2 = rows + [(t, UPS2_LABEL, s, 1.3) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
+    lines = "\n".join(ingredient_lines(_scores(ups2), costs={N3: 2.0, FLASH: 1.0}))
+    assert f"Combination order (the rule): `{FLASH}`." in lines  # n3 at 2x does not beat two updates (+0.3)
+    assert ingredient_lines(_scores(_base())) == []
