@@ -365,6 +365,17 @@ def test_sigkilled_run_with_obs_norm_and_reward_scale_resumes_bit_identical(tmp_
 
 
 @pytest.mark.slow
+def test_sigkilled_run_with_the_cheap_ingredients_resumes_bit_identical(tmp_path):
+    """CrossQ's running statistics, the n-step buffer's episode ends and the learning-rate schedule
+    survive a kill: the resumed run equals the whole one."""
+    extra = {"crossq": True, "renorm_warmup": 200, "n_step": 3, "lr_end_scale": 0.5}
+    ref, run = _killed_and_resumed(tmp_path, "sac_ce", False, extra)
+    assert_same_run(ref, run)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert "critic.net.renorms.0.running_mean" in ckpt["state_dict"]
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["ce", "sac"])
 def test_sigkilled_compiled_run_resumes_bit_identical(tmp_path, agent):
     assert_same_run(*_killed_and_resumed(tmp_path, agent, True))
