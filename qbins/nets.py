@@ -64,6 +64,7 @@ class EnsembleBatchRenorm(nn.Module):
         sigma = (self.running_var + RENORM_EPS).sqrt()  # (E, 1, H)
         if stats is None:
             return (x - self.running_mean) / sigma * self.weight + self.bias
+        x = x.float()  # the statistics in float32 under bf16 autocast (a no-op in fp32)
         mean, var = x.mean(1, keepdim=True), x.var(1, keepdim=True, unbiased=False)  # (E, 1, H)
         sigma_b = (var + RENORM_EPS).sqrt()
         on = self.steps >= self.warmup  # a tensor: no host sync

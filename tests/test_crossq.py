@@ -181,3 +181,19 @@ def test_a_crossq_run_trains_saves_and_loads(tmp_path):
     torch.testing.assert_close(
         loaded.agent.critic.net.renorms[0].running_mean, run.agent.critic.net.renorms[0].running_mean
     )
+
+
+@pytest.mark.parametrize("pure", [False, True])
+def test_crossq_under_bf16_keeps_float32_statistics(pure):
+    """Under bf16 autocast the hidden activations are bfloat16: BatchRenorm's statistics are taken in
+    float32 and the running ones stay float32."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # where bf16 would be slower, build_agent warns and falls back
+        agent = build_agent(qbins.make_config("sac_ce", "Pendulum-v1", hidden=(16,), crossq=True), 3, 1)
+    agent.precision = "bf16"  # forced: the autocast path whatever this CPU prefers
+    if pure:
+        agent.enable_compile(compile=False)
+    for i in range(2):
+        assert torch.isfinite(agent.update(batch(seed=i))["critic_loss"])
+    for norm in agent.critic.net.renorms:
+        assert norm.running_mean.dtype == torch.float32 and norm.steps.item() == 2
