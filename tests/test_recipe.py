@@ -402,7 +402,9 @@ def test_scaled_rewards_start_sacs_temperature_at_a_hundredth():
     "ingredient", [dict(crossq=True), dict(n_step=3), dict(tau=0.01, policy_delay=2, lr_end_scale=0.5)], ids=str
 )
 def test_the_recipe_with_each_cheap_ingredient_learns_pendulum(ingredient):
-    # the ingredients of the best one-update-per-step agents (docs/mujoco.md), each on the recipe
-    sets = dict(support="scaled", obs_norm=True, gamma="auto", test_episodes=20, eval_every=0, **ingredient)
+    # the ingredients of the best one-update-per-step agents (docs/mujoco.md), each on the recipe; 2x64
+    # networks keep it to about a minute (seed 1: -132.9 crossq, -133.7 n_step=3, -139.9 FlashSAC's schedule)
+    sets = dict(support="scaled", obs_norm=True, gamma="auto", test_episodes=20, eval_every=0, hidden=(64, 64))
+    sets.update(ingredient)
     run = qbins.train("sac_ce", "Pendulum-v1", seed=1, steps=10_000, **sets)
     assert run.summary["eval_return_mean"] >= -250, run.summary
