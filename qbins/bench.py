@@ -236,6 +236,19 @@ RECIPE_VARIANTS = (
     "sac_ce+support=scaled",
     "sac_ce+support=scaled+obs_norm=true",
 )
+# the cheap ingredients of the best one-update-per-step agents, each on the recipe (docs/mujoco.md,
+# "Level with the best UTD-1 agents"): qbins bench --agents *LEVEL_VARIANTS
+_RECIPE_SETS = "support=scaled+obs_norm=true+gamma=auto"
+LEVEL_VARIANTS = (
+    "sac",
+    f"sac_ce+{_RECIPE_SETS}",
+    f"sac_ce+{_RECIPE_SETS}+target_entropy_scale=0.5",
+    f"sac_ce+{_RECIPE_SETS}+crossq=true",
+    f"sac_ce+{_RECIPE_SETS}+n_step=3",
+    f"sac_ce+{_RECIPE_SETS}+tau=0.01+policy_delay=2+lr_end_scale=0.5",
+    f"sac_ce+{_RECIPE_SETS}+batch_size=512",
+    f"sac_ce+{_RECIPE_SETS}+updates_per_step=2",
+)
 
 
 def _time_contender(

@@ -80,3 +80,25 @@ def test_the_lines_order_the_ingredients_that_help_and_wait_for_missing_runs():
     lines = "\n".join(ingredient_lines(_scores(ups2), costs={N3: 2.0, FLASH: 1.0}))
     assert f"Combination order (the rule): `{FLASH}`." in lines  # n3 at 2x does not beat two updates (+0.3)
     assert ingredient_lines(_scores(_base())) == []
+
+
+def test_the_bench_times_the_screenings_ingredients_as_the_study_runs_them():
+    """``qbins bench --agents *LEVEL_VARIANTS`` builds, for each ingredient, the config its study label runs."""
+    import warnings
+
+    import qbins
+    from qbins.bench import LEVEL_VARIANTS, parse_variant
+    from qbins.study.grid import RECIPE_INGREDIENTS, RECIPE_VARIANTS
+
+    benched = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no setting of a variant may be ignored
+        for v in LEVEL_VARIANTS:
+            agent, sets = parse_variant(v)
+            benched.append(qbins.make_config(agent, "HalfCheetah-v4", **sets))
+    labels = [C] + [f"{C}_{n}" for n in ("ent_half", "crossq", "n3", "flash", "b512")]
+    table = {**RECIPE_VARIANTS, **RECIPE_INGREDIENTS}
+    for cfg, label in zip(benched[1:], labels):
+        agent, sets = table[label]
+        assert cfg == qbins.make_config(agent, "HalfCheetah-v4", **sets), label
+    assert benched[-1].updates_per_step == 2 and benched[0].agent == "sac"
