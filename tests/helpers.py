@@ -98,3 +98,39 @@ def assert_same_run(ref, run, skip=()):
     assert {k: v for k, v in sa.items() if k not in TIMING | set(skip)} == {
         k: v for k, v in sb.items() if k not in TIMING | set(skip)
     }
+
+
+def assert_population_matches_singles(cfg, make_batch, seeds=(1, 2), updates: int = 3, obs_dim=3, act_dim=1):
+    """Agents of ``cfg`` at ``seeds`` in one ``PopulationUpdate``, against a pure-update twin of each
+    from the same start: every update's critic loss and the final parameters agree (up to the rounding
+    of differently shaped matmul kernels). Update ``i`` of seed ``k`` draws its noise from stream
+    ``100 i + k`` and trains on ``make_batch(seed=10 k + i)``. Returns ``(agents, twins)``."""
+    import torch
+
+    from qbins.agents import build_agent
+    from qbins.agents.compiled import PopulationUpdate
+
+    agents, singles = [], []
+    for seed in seeds:
+        torch.manual_seed(seed)
+        agents.append(build_agent(cfg.replace(seed=seed), obs_dim, act_dim))
+        twin = build_agent(cfg.replace(seed=seed), obs_dim, act_dim)
+        twin.load_state_dict(agents[-1].state_dict())
+        twin.enable_compile(compile=False)
+        singles.append(twin)
+    pop = PopulationUpdate(agents, compile=False)
+
+    def drawn(agent, k, i):  # each seed's update draws its noise from a stream of its own
+        torch.manual_seed(100 * i + k)
+        return agent.update_inputs(make_batch(seed=10 * k + i))
+
+    for i in range(updates):
+        metrics = pop([drawn(a, k, i) for k, a in enumerate(agents)])
+        for k, s in enumerate(singles):
+            torch.manual_seed(100 * i + k)
+            own = s.update(make_batch(seed=10 * k + i))
+            assert torch.allclose(metrics["critic_loss"][k], own["critic_loss"], rtol=1e-5)
+    for a, s in zip(agents, singles):
+        for (param, p), q in zip(a.named_parameters(), s.parameters()):
+            assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), param
+    return agents, singles

@@ -10,10 +10,10 @@ import torch
 
 import qbins
 from qbins.agents import build_agent
-from qbins.agents.compiled import PopulationUpdate
 from qbins.critics import ScalarCritic
 from qbins.errors import QbinsError, QbinsWarning
 from qbins.nets import RENORM_EPS, EnsembleBatchRenorm
+from tests.helpers import assert_population_matches_singles
 from tests.test_agents import batch
 from tests.test_compiled import assert_same, pair
 
@@ -123,27 +123,8 @@ def test_a_compiled_crossq_update_matches_eager():
 
 def test_a_crossq_population_update_matches_each_agents_own():
     cfg = qbins.make_config("sac", "Pendulum-v1", hidden=(16,), crossq=True, renorm_warmup=1)
-    agents, singles = [], []
-    for seed in (1, 2):
-        torch.manual_seed(seed)
-        agents.append(build_agent(cfg.replace(seed=seed), 3, 1))
-        twin = build_agent(cfg.replace(seed=seed), 3, 1)
-        twin.load_state_dict(agents[-1].state_dict())
-        twin.enable_compile(compile=False)
-        singles.append(twin)
-    pop = PopulationUpdate(agents, compile=False)
-    for i in range(3):
-        inputs = []
-        for k, a in enumerate(agents):
-            torch.manual_seed(10 * i + k)
-            inputs.append(a.update_inputs(batch(seed=i + k)))
-        metrics = pop(inputs)
-        for k, s in enumerate(singles):
-            torch.manual_seed(10 * i + k)
-            assert torch.allclose(metrics["critic_loss"][k], s.update(batch(seed=i + k))["critic_loss"], rtol=1e-5)
+    agents, singles = assert_population_matches_singles(cfg, batch)
     for a, s in zip(agents, singles):
-        for (n, p), q in zip(a.named_parameters(), s.parameters()):
-            assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), n
         torch.testing.assert_close(a.critic.net.renorms[1].running_var, s.critic.net.renorms[1].running_var)
 
 

@@ -166,32 +166,11 @@ def test_eager_and_pure_n_step_updates_agree(name):
 def test_a_population_n_step_update_matches_each_agents_own(name):
     """The vmapped update of 2 seeds on n-step batches (and, for sac, intermediate-state noise)
     equals each seed's own functional update."""
-    from qbins.agents.compiled import PopulationUpdate
     from qbins.config import resolve
+    from tests.helpers import assert_population_matches_singles
 
     cfg = resolve(name, "Pendulum-v1", {"hidden": (8,), "n_step": 3, "gamma": G, "v_min": -5.0, "v_max": 5.0})
-    agents, singles = [], []
-    for seed in (1, 2):
-        torch.manual_seed(seed)
-        agents.append(build_agent(cfg.replace(seed=seed), 3, 1))
-        twin = build_agent(cfg.replace(seed=seed), 3, 1)
-        twin.load_state_dict(agents[-1].state_dict())
-        twin.enable_compile(compile=False)
-        singles.append(twin)
-    pop = PopulationUpdate(agents, compile=False)
-    for i in range(2):
-        inputs = []
-        for k, a in enumerate(agents):
-            torch.manual_seed(100 * i + k)
-            inputs.append(a.update_inputs(_n_step_batch(seed=10 * k + i)))
-        metrics = pop(inputs)
-        for k, s in enumerate(singles):
-            torch.manual_seed(100 * i + k)
-            own = s.update(_n_step_batch(seed=10 * k + i))
-            assert torch.allclose(metrics["critic_loss"][k], own["critic_loss"], rtol=1e-5)
-    for a, s in zip(agents, singles):
-        for (param, p), q in zip(a.named_parameters(), s.parameters()):
-            assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), param
+    assert_population_matches_singles(cfg, _n_step_batch, updates=2)
 
 
 def test_n_step_must_be_a_positive_integer():

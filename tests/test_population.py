@@ -15,11 +15,10 @@ import torch
 
 import qbins
 import tests.faulty_envs  # noqa: F401  (registers the faulty envs)
-from qbins.agents import build_agent
-from qbins.agents.compiled import PopulationUpdate
 from qbins.errors import QbinsError
 from qbins.study import expand, run_study
 from qbins.training import DivergedError, train, train_population
+from tests.helpers import assert_population_matches_singles
 from tests.test_agents import batch
 
 TINY = dict(
@@ -95,30 +94,8 @@ def test_population_run_directory_is_a_single_runs(tmp_path):
 def test_one_population_update_matches_each_agents_own(name):
     """The vmapped update of 3 agents equals each agent's own functional update on its own inputs
     (up to the rounding of differently shaped matmul kernels)."""
-    c = cfg(name)
-    agents, singles = [], []
-    for seed in (1, 2, 3):
-        torch.manual_seed(seed)
-        agents.append(build_agent(c.replace(seed=seed), 3, 1))
-        twin = build_agent(c.replace(seed=seed), 3, 1)
-        twin.load_state_dict(agents[-1].state_dict())
-        twin.enable_compile(compile=False)
-        singles.append(twin)
-    pop = PopulationUpdate(agents, compile=False)
-
-    def drawn(agent, k, i):  # each seed's update draws its noise from a stream of its own
-        torch.manual_seed(100 * i + k)
-        return agent.update_inputs(batch(seed=10 * k + i))
-
-    for i in range(3):
-        metrics = pop([drawn(a, k, i) for k, a in enumerate(agents)])
-        for k, s in enumerate(singles):
-            torch.manual_seed(100 * i + k)
-            own = s.update(batch(seed=10 * k + i))
-            assert torch.allclose(metrics["critic_loss"][k], own["critic_loss"], rtol=1e-5)
+    agents, singles = assert_population_matches_singles(cfg(name), batch, seeds=(1, 2, 3))
     for a, s in zip(agents, singles):
-        for (param, p), q in zip(a.named_parameters(), s.parameters()):
-            assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), param
         assert a.n_updates == 3
         # each agent's optimiser state is a view of its slice of the population's (what checkpoints save)
         for key, value in a.critic_opt.state_dict()["state"].items():
