@@ -75,12 +75,11 @@ class SACAgent(Agent):
         """``(loss, metrics)``; with ``crossq`` ``(loss, metrics, stats)`` of the online critic's joint
         pass (``Critic.joint_loss``), whose statistics ``critic.track`` adds after the step."""
         with torch.no_grad():
-            if self.cfg.crossq:
-                inputs = self._target_inputs(batch, alpha, eps_next, eps_mid)
-            else:
-                target = self._target(batch, alpha, eps_next, eps_mid)
-        if self.cfg.crossq:
+            inputs = self._target_inputs(batch, alpha, eps_next, eps_mid)
+        if self.critic_target is None:  # CrossQ: the online critic's joint pass gives the target
             return self.critic.joint_loss(batch.obs, batch.act, *inputs)
+        with torch.no_grad():
+            target = self.critic_target.target(*inputs)
         return self.critic.loss(batch.obs, batch.act, target)
 
     def actor_loss(self, obs: Tensor, act: Tensor, log_prob: Tensor, alpha: Tensor) -> Tensor:
