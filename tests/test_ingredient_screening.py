@@ -245,3 +245,30 @@ def test_the_verdict_reads_level_and_p_of_x_over_c_on_fresh_seeds_only():
     text = "\n".join(level_lines(ours[ours.label == C], scores[scores.label == C], best, None))
     assert f"| Walker2d | `{C}` |" in text and "The combination's verdict: not yet" in text
     assert level_lines(ours[ours.label == "other"], scores[scores.label == "other"], best, None) == []
+
+
+def test_the_verdict_places_the_runs_beside_every_published_utd1_agent_with_cis():
+    from qbins.analysis.ingredients import level_lines, utd1_beside_lines
+
+    rows = []
+    for seed in (0, 1, 2):
+        rows += [
+            ("FlashSAC", "FlashSAC", "HalfCheetah", seed, 99_000, 9_000.0 + 300 * seed),  # mean 9,300
+            ("FlashSAC", "FlashSAC", "HalfCheetah", seed, 130_000, 9e9),  # not the evaluation nearest 100k
+            ("SimbaV2", "CrossQ", "Hopper", seed, 100_500, 2_700.0 + 30 * seed),  # mean 2,730
+            ("SimbaV2", "SAC", "Hopper", seed, 100_000, 5_000.0),  # not a UTD-1 agent
+            ("DR.Q", "DR.Q", "Ant", seed, 100_000, 3_800.0),  # not a verdict task: no column
+        ]
+    pub = pd.DataFrame(rows, columns=["source", "algorithm", "task", "seed", "step", "value"])
+    ours = pd.DataFrame(
+        [("Hopper", C, s, 3_000.0 + 10 * s) for s in (4, 5, 6)], columns=["task", "label", "seed", "value"]
+    )
+    text = "\n".join(utd1_beside_lines(ours, pub, [C]))
+    assert f"| task | `{C}` | FlashSAC | CrossQ |" in text and "DR.Q" not in text and "MR.Q" not in text
+    assert "| HalfCheetah | - | 9,300 [" in text and "] (3) | - |" in text
+    assert "| Hopper | 3,050 [" in text and "| 2,730 [" in text
+    assert "| Walker2d | - | - | - |" in text
+    best = {"Hopper": ("CrossQ", 2_730.0)}
+    with_pub = level_lines(ours, ours.assign(value=ours.value / 1000.0), best, None, pub)
+    assert "| FlashSAC | CrossQ |" in "\n".join(with_pub)
+    assert "FlashSAC" not in "\n".join(level_lines(ours, ours.assign(value=ours.value / 1000.0), best, None))

@@ -226,14 +226,38 @@ def best_utd1(published: pd.DataFrame, step: int = 100_000) -> dict[str, tuple[s
     return {r.task: (r.algorithm, float(r.value)) for r in best.itertuples()}
 
 
+def utd1_beside_lines(ours: pd.DataFrame, published: pd.DataFrame, labels: list[str], step: int = 100_000) -> list[str]:
+    """Markdown: per task of ``LEVEL_TASKS``, each of ``labels``' final returns (``ours``, already
+    kept to ``LEVEL_SEEDS``) beside every published UTD-1 agent's (``UTD1_AGENTS``) returns at its
+    evaluation nearest ``step``, each "mean [95% CI] (seeds)"; a published agent without a curve on
+    any of the tasks gets no column."""
+    from qbins.analysis.published import at_step  # published imports this module
+
+    near = at_step(published[published.algorithm.isin(UTD1_AGENTS)], step)
+    agents = [a for a in UTD1_AGENTS if a in set(near[near.task.isin(LEVEL_TASKS)].algorithm)]
+    head = ["task", *(f"`{lab}`" for lab in labels), *agents]
+    lines = ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for task in LEVEL_TASKS:
+        cells = [mean_ci_cell(ours[(ours.task == task) & (ours.label == lab)].value.to_numpy()) for lab in labels]
+        cells += [mean_ci_cell(near[(near.task == task) & (near.algorithm == a)].value.to_numpy()) for a in agents]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def level_lines(
-    ours: pd.DataFrame, scores: pd.DataFrame, best: dict[str, tuple[str, float]], chosen: str | None
+    ours: pd.DataFrame,
+    scores: pd.DataFrame,
+    best: dict[str, tuple[str, float]],
+    chosen: str | None,
+    published: pd.DataFrame | None = None,
 ) -> list[str]:
     """Markdown: the verdict's reading on ``LEVEL_SEEDS`` of ``LEVEL_TASKS`` (``ours``: final
     returns; ``scores``: the same normalised; ``best``: ``best_utd1``). The recipe C always, as the
     standing to beat; the chosen combination X (``chosen``) and its matched control where they ran:
     per task the mean with its 95% CI and its fraction of the best published UTD-1 mean (level at
-    0.9 or more), Welch's test against C and against the control, and over the tasks P(X > C)."""
+    0.9 or more), Welch's test against C and against the control, and over the tasks P(X > C).
+    With ``published`` (the reference table), then the same runs beside every published UTD-1 agent
+    with their CIs (``utd1_beside_lines``)."""
     base = ABLATION_LABELS["C"]
     keep = lambda d: d[d.task.isin(LEVEL_TASKS) & d.seed.isin(LEVEL_SEEDS)]  # noqa: E731
     ours, scores = keep(ours), keep(scores)
@@ -263,6 +287,8 @@ def level_lines(
                     else "- | - | - |"
                 )
             )
+    if published is not None:
+        lines += utd1_beside_lines(ours, published, shown)
     if chosen is None or chosen not in shown:
         return [*lines, "", "The combination's verdict: not yet (the screening has not chosen one, or it has not run)."]
     for task in LEVEL_TASKS:

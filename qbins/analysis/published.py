@@ -196,7 +196,7 @@ def _aggregate_lines(
     ing, chosen_x = ingredient_reading(scores, costs)
     lines += ing
     if published is not None:
-        lines += level_lines(ours, scores, best_utd1(published), chosen_x)
+        lines += level_lines(ours, scores, best_utd1(published), chosen_x, published)
     for other in ("sac", "td3"):
         if "ce_plus" in mats and other in mats:
             p, lo, hi = probability_of_improvement(mats["ce_plus"], mats[other])
