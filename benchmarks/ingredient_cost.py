@@ -13,10 +13,13 @@ env step as a run pays it.
 (docs/mujoco.md, "Level with the best UTD-1 agents") each on top of the recipe, and the recipe at
 two updates per env step (its learning step pays both updates). ``--json PATH`` also writes each
 level variant's learning step in ms under its study label (the file ``qbins compare`` reads as
-``ingredient_cost.json`` in the study's folder, for the screening's cost clause).
+``ingredient_cost.json`` in the study's folder, for the screening's cost clause). ``--labels`` adds
+recipe-study labels of ingredient combinations (``sac_ce_scaled_obs_gamma_n3_flash``, their matched
+controls ``sac_ln_...``) to the level variants, so that the chosen combination is timed in the same
+invocation as the recipe it is compared with.
 
 Usage: python benchmarks/ingredient_cost.py [--n 300] [--repeats 5] [--compile|--no-compile] [--variants recipe|level]
-       [--json PATH]
+       [--labels LABEL ...] [--json PATH]
 """
 
 from __future__ import annotations
@@ -39,25 +42,43 @@ VARIANTS = {
 }
 
 
-def level_variants() -> dict[str, tuple[str, dict]]:
+def _combinations(labels) -> dict[str, tuple[str, dict]]:
+    """Each of ``labels`` (recipe-study labels of ingredient combinations and their controls) with
+    its agent and settings; an unknown label raises naming the allowed ones."""
+    from qbins.errors import QbinsError
+    from qbins.study.grid import RECIPE_INGREDIENTS, RECIPE_INGREDIENTS_SETS
+
+    bad = [lab for lab in labels if lab not in RECIPE_INGREDIENTS]
+    if bad:
+        raise QbinsError(
+            f"--labels {' '.join(bad)} is not an ingredient combination of the recipe study: allowed "
+            "sac_ce_scaled_obs_gamma_<ingredients> or sac_ln_scaled_obs_gamma_<ingredients>, <ingredients> "
+            f"one or more of {', '.join(RECIPE_INGREDIENTS_SETS)} joined by _ in that order"
+        )
+    return {lab: (RECIPE_INGREDIENTS[lab][0], dict(RECIPE_INGREDIENTS[lab][1])) for lab in labels}
+
+
+def level_variants(labels=()) -> dict[str, tuple[str, dict]]:
     """``sac``, the recipe, each ingredient of ``qbins.study.grid.RECIPE_INGREDIENTS_SETS`` on top of
-    it, and the recipe at ``updates_per_step=2``."""
+    it, the recipe at ``updates_per_step=2``, then the combinations ``labels`` (``_combinations``)."""
     from qbins.study.grid import _RECIPE, RECIPE_INGREDIENTS_SETS
 
     out = {"sac": ("sac", {}), "recipe (sac_ce_recipe)": ("sac_ce", dict(_RECIPE))}
     out.update({f"recipe+{k}": ("sac_ce", dict(_RECIPE, **v)) for k, v in RECIPE_INGREDIENTS_SETS.items()})
     out["recipe+updates_per_step=2"] = ("sac_ce", dict(_RECIPE, updates_per_step=2))
+    out.update({lab: v for lab, v in _combinations(labels).items() if lab not in level_labels().values()})
     return out
 
 
-def level_labels() -> dict[str, str]:
-    """The recipe study's label of each ``level_variants()`` row that has one (every row but ``sac``)."""
+def level_labels(labels=()) -> dict[str, str]:
+    """The recipe study's label of each ``level_variants(labels)`` row that has one (every row but ``sac``)."""
     from qbins.analysis.ingredients import UPS2_LABEL
     from qbins.analysis.recipe import ABLATION_LABELS
     from qbins.study.grid import RECIPE_INGREDIENTS_SETS, ingredient_label
 
     out = {"recipe (sac_ce_recipe)": ABLATION_LABELS["C"], "recipe+updates_per_step=2": UPS2_LABEL}
     out.update({f"recipe+{k}": ingredient_label([k]) for k in RECIPE_INGREDIENTS_SETS})
+    out.update({lab: lab for lab in _combinations(labels) if lab not in out.values()})
     return out
 
 
@@ -86,6 +107,7 @@ def main() -> None:
     from qbins.agents import build_agent
     from qbins.buffer import ReplayBuffer
     from qbins.envs import make_env
+    from qbins.errors import QbinsError
     from qbins.evaluation import cpu_model
 
     p = argparse.ArgumentParser()
@@ -93,11 +115,17 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--variants", choices=("recipe", "level"), default="recipe")
+    p.add_argument("--labels", nargs="+", default=[], help="also time these ingredient combinations (study labels)")
     p.add_argument("--json", default=None, help="also write the level variants' ms per learning step here")
     args = p.parse_args()
     if args.json and args.variants != "level":
         p.error(f"--json {args.json!r} needs --variants level (got {args.variants!r})")
-    variants = VARIANTS if args.variants == "recipe" else level_variants()
+    if args.labels and args.variants != "level":
+        p.error(f"--labels {' '.join(args.labels)} needs --variants level (got {args.variants!r})")
+    try:
+        variants = VARIANTS if args.variants == "recipe" else level_variants(args.labels)
+    except QbinsError as e:
+        p.error(str(e))
     torch.set_num_threads(1)
     env = make_env("HalfCheetah-v4", seed=0)
     obs, _ = env.reset(seed=0)
@@ -148,7 +176,7 @@ def main() -> None:
     if args.json:
         from qbins.io import write_json
 
-        labels = level_labels()
+        labels = level_labels(args.labels)
         write_json(
             args.json,
             {
@@ -157,7 +185,8 @@ def main() -> None:
                 "torch_threads": 1,
                 "compiled": args.compile,
                 "command": f"python benchmarks/ingredient_cost.py --n {args.n} --repeats {args.repeats} "
-                f"--{'' if args.compile else 'no-'}compile --variants level",
+                f"--{'' if args.compile else 'no-'}compile --variants level"
+                + (f" --labels {' '.join(args.labels)}" if args.labels else ""),
                 "env_step_ms": 1000 * env_s,
                 "learning_step_ms": {labels[k]: v for k, v in step_ms.items() if k in labels},
                 "sac_learning_step_ms": step_ms["sac"],

@@ -272,3 +272,25 @@ def test_the_verdict_places_the_runs_beside_every_published_utd1_agent_with_cis(
     with_pub = level_lines(ours, ours.assign(value=ours.value / 1000.0), best, None, pub)
     assert "| FlashSAC | CrossQ |" in "\n".join(with_pub)
     assert "FlashSAC" not in "\n".join(level_lines(ours, ours.assign(value=ours.value / 1000.0), best, None))
+
+
+def test_the_cost_benchmark_times_a_combination_by_its_study_label():
+    import importlib.util
+    from pathlib import Path
+
+    from qbins.errors import QbinsError
+    from qbins.study.grid import STUDIES
+
+    path = Path(__file__).parents[1] / "benchmarks" / "ingredient_cost.py"
+    spec = importlib.util.spec_from_file_location("ingredient_cost", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    X, XC = f"{C}_n3_flash", "sac_ln_scaled_obs_gamma_n3_flash"
+    variants, labels = mod.level_variants([X, XC, f"{C}_n3"]), mod.level_labels([X, XC, f"{C}_n3"])
+    assert list(variants)[-2:] == [X, XC] and list(variants).count("recipe+n3") == 1  # n3 alone: its own row
+    assert labels[X] == X and labels[XC] == XC and list(labels.values()).count(f"{C}_n3") == 1
+    recipe = {lab: (agent, sets) for lab, agent, sets in STUDIES["recipe"](None, "HalfCheetah-v4")}
+    assert variants[X] == recipe[X] and variants[XC] == recipe[XC] and variants[XC][0] == "sac"
+    assert variants[X][1]["n_step"] == 3 and variants[X][1]["policy_delay"] == 2
+    with pytest.raises(QbinsError, match=f"--labels {C}_flash_n3 is not an ingredient combination.*ent_half, crossq"):
+        mod.level_variants([f"{C}_flash_n3"])
