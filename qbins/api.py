@@ -239,6 +239,29 @@ def train_population(
     ]
 
 
+def _check_extension(path: Path, cfg: Config, steps: int | None) -> None:
+    """Why the finished run in ``path`` (its ``cfg``) cannot be extended to ``steps``, as a
+    QbinsError; nothing when it can."""
+    done = int(io.read_json(path / "summary.json").get("total_steps", cfg.steps))
+    if steps is None:
+        raise QbinsError(
+            f"run directory {str(path)!r} holds a finished run of {done:,} steps: nothing to resume; "
+            f"to train it on, give a larger budget (qbins train --resume {str(path)!r} --steps N, or "
+            "qbins.resume(run_dir, steps=N))"
+        )
+    if steps <= done:
+        raise QbinsError(f"steps={steps:,} does not extend {str(path)!r}: it has trained {done:,} steps already")
+    if not (path / RESUME_FILE).is_file():
+        raise QbinsError(
+            f"cannot extend {str(path)!r}: its {RESUME_FILE} was not kept when it finished (keep_resume=false, "
+            f"or a run from before qbins kept it): train a new run with steps={steps:,}"
+        )
+    if cfg.episodes and done < cfg.steps:
+        raise QbinsError(
+            f"cannot extend {str(path)!r} with more steps: it ended on its episode budget (episodes={cfg.episodes})"
+        )
+
+
 def resume(
     run_dir: str | Path,
     progress: bool | None = True,
@@ -270,26 +293,9 @@ def resume(
         if n is None or n < 1:
             raise QbinsError(f"steps={steps!r} is invalid: give a positive integer step budget (e.g. 40000 or 4e4)")
         steps = n
-    if (path / "summary.json").is_file():
-        done = int(io.read_json(path / "summary.json").get("total_steps", cfg.steps))
-        if steps is None:
-            raise QbinsError(
-                f"run directory {str(path)!r} holds a finished run of {done:,} steps: nothing to resume; "
-                f"to train it on, give a larger budget (qbins train --resume {str(path)!r} --steps N, or "
-                "qbins.resume(run_dir, steps=N))"
-            )
-        if steps <= done:
-            raise QbinsError(f"steps={steps:,} does not extend {str(path)!r}: it has trained {done:,} steps already")
-        if not (path / RESUME_FILE).is_file():
-            raise QbinsError(
-                f"cannot extend {str(path)!r}: its {RESUME_FILE} was not kept when it finished (keep_resume=false, "
-                f"or a run from before qbins kept it): train a new run with steps={steps:,}"
-            )
-        if cfg.episodes and done < cfg.steps:
-            raise QbinsError(
-                f"cannot extend {str(path)!r} with more steps: it ended on its episode budget (episodes={cfg.episodes})"
-            )
     finished = (path / "summary.json").is_file()
+    if finished:
+        _check_extension(path, cfg, steps)
     extended = steps is not None and steps != cfg.steps
     cfg = cfg.replace(steps=steps) if extended else cfg
 
