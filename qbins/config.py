@@ -185,61 +185,7 @@ class Config:
             value = getattr(self, f.name)
             if isinstance(value, float) and not math.isfinite(value):
                 raise QbinsError(f"{f.name}={value} is invalid: must be a finite number")
-        bad = sorted(set(self.wandb) & set(WANDB_FORBIDDEN))
-        if bad:
-            raise QbinsError(f"wandb={self.wandb!r} is invalid: a W&B project name cannot contain {' '.join(bad)}")
-        if not 0 <= self.seed <= MAX_SEED:
-            raise QbinsError(f"seed={self.seed} is invalid: allowed 0 <= seed <= {MAX_SEED} (2**32 - 1)")
-        positive = [
-            "batch_size",
-            "buffer_size",
-            "eval_episodes",
-            "policy_delay",
-            "n_critics",
-            "updates_per_step",
-            "n_step",
-        ]
-        for name in positive:
-            if getattr(self, name) <= 0:
-                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be a positive integer")
-        for name in [
-            "steps",
-            "episodes",
-            "warmup_steps",
-            "eval_every",
-            "test_episodes",
-            "q_episodes",
-            "threads",
-            "renorm_warmup",
-        ]:
-            if getattr(self, name) < 0:
-                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
-        if self.checkpoint_every < 0:
-            raise QbinsError(f"checkpoint_every={self.checkpoint_every} is invalid: must be >= 0 (0: no checkpoints)")
-        if not self.reward_g_max > 0:  # before the support check: support=scaled derives v_min/v_max from it
-            raise QbinsError(f"reward_g_max={self.reward_g_max} is invalid: must be > 0")
-        if self.num_atoms < 2:
-            raise QbinsError(f"num_atoms={self.num_atoms} is invalid: need at least 2")
-        if not self.v_min < self.v_max:
-            raise QbinsError(f"v_min={self.v_min} >= v_max={self.v_max}: v_min must be < v_max")
-        if not 0.0 < self.gamma <= 1.0:
-            raise QbinsError(f"gamma={self.gamma} is invalid: allowed 0 < gamma <= 1")
-        if not 0.0 < self.tau <= 1.0:
-            raise QbinsError(f"tau={self.tau} is invalid: allowed 0 < tau <= 1")
-        for name in ["actor_lr", "critic_lr", "alpha_lr", "init_alpha"]:
-            if not getattr(self, name) > 0:
-                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be > 0")
-        for name in ["exploration_noise", "target_noise", "noise_clip", "support_reach", "lr_end_scale"]:
-            if getattr(self, name) < 0:
-                raise QbinsError(f"{name}={getattr(self, name)} is invalid: must be >= 0")
-        if not self.hidden or any(h <= 0 for h in self.hidden):
-            raise QbinsError(f"hidden={self.hidden} is invalid: need one or more positive sizes")
-        if not self.hl_gauss_sigma > 0:
-            raise QbinsError(f"hl_gauss_sigma={self.hl_gauss_sigma} is invalid: must be > 0 (a ratio of dz)")
-        if self.support == "auto" and self.warmup_steps == 0:
-            raise QbinsError("support=auto is invalid with warmup_steps=0: the support is set from the warm-up")
-        if self.buffer_size < self.batch_size:
-            raise QbinsError(f"buffer_size={self.buffer_size} is smaller than batch_size={self.batch_size}")
+        _check_ranges(self)
         check_device_name(self.device)
 
     def to_dict(self) -> dict[str, Any]:
@@ -259,6 +205,66 @@ class Config:
 
     def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
+
+
+def _check_ranges(cfg: Config) -> None:
+    """Each field's allowed range and the fields that must agree; a QbinsError naming the first
+    bad value and what is allowed."""
+    bad = sorted(set(cfg.wandb) & set(WANDB_FORBIDDEN))
+    if bad:
+        raise QbinsError(f"wandb={cfg.wandb!r} is invalid: a W&B project name cannot contain {' '.join(bad)}")
+    if not 0 <= cfg.seed <= MAX_SEED:
+        raise QbinsError(f"seed={cfg.seed} is invalid: allowed 0 <= seed <= {MAX_SEED} (2**32 - 1)")
+    positive = [
+        "batch_size",
+        "buffer_size",
+        "eval_episodes",
+        "policy_delay",
+        "n_critics",
+        "updates_per_step",
+        "n_step",
+    ]
+    for name in positive:
+        if getattr(cfg, name) <= 0:
+            raise QbinsError(f"{name}={getattr(cfg, name)} is invalid: must be a positive integer")
+    for name in [
+        "steps",
+        "episodes",
+        "warmup_steps",
+        "eval_every",
+        "test_episodes",
+        "q_episodes",
+        "threads",
+        "renorm_warmup",
+    ]:
+        if getattr(cfg, name) < 0:
+            raise QbinsError(f"{name}={getattr(cfg, name)} is invalid: must be >= 0")
+    if cfg.checkpoint_every < 0:
+        raise QbinsError(f"checkpoint_every={cfg.checkpoint_every} is invalid: must be >= 0 (0: no checkpoints)")
+    if not cfg.reward_g_max > 0:  # before the support check: support=scaled derives v_min/v_max from it
+        raise QbinsError(f"reward_g_max={cfg.reward_g_max} is invalid: must be > 0")
+    if cfg.num_atoms < 2:
+        raise QbinsError(f"num_atoms={cfg.num_atoms} is invalid: need at least 2")
+    if not cfg.v_min < cfg.v_max:
+        raise QbinsError(f"v_min={cfg.v_min} >= v_max={cfg.v_max}: v_min must be < v_max")
+    if not 0.0 < cfg.gamma <= 1.0:
+        raise QbinsError(f"gamma={cfg.gamma} is invalid: allowed 0 < gamma <= 1")
+    if not 0.0 < cfg.tau <= 1.0:
+        raise QbinsError(f"tau={cfg.tau} is invalid: allowed 0 < tau <= 1")
+    for name in ["actor_lr", "critic_lr", "alpha_lr", "init_alpha"]:
+        if not getattr(cfg, name) > 0:
+            raise QbinsError(f"{name}={getattr(cfg, name)} is invalid: must be > 0")
+    for name in ["exploration_noise", "target_noise", "noise_clip", "support_reach", "lr_end_scale"]:
+        if getattr(cfg, name) < 0:
+            raise QbinsError(f"{name}={getattr(cfg, name)} is invalid: must be >= 0")
+    if not cfg.hidden or any(h <= 0 for h in cfg.hidden):
+        raise QbinsError(f"hidden={cfg.hidden} is invalid: need one or more positive sizes")
+    if not cfg.hl_gauss_sigma > 0:
+        raise QbinsError(f"hl_gauss_sigma={cfg.hl_gauss_sigma} is invalid: must be > 0 (a ratio of dz)")
+    if cfg.support == "auto" and cfg.warmup_steps == 0:
+        raise QbinsError("support=auto is invalid with warmup_steps=0: the support is set from the warm-up")
+    if cfg.buffer_size < cfg.batch_size:
+        raise QbinsError(f"buffer_size={cfg.buffer_size} is smaller than batch_size={cfg.batch_size}")
 
 
 MAX_SEED = 2**32 - 1
