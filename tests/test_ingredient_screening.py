@@ -25,6 +25,19 @@ def _base(seeds=(1, 2, 3)):
     return [(t, C, s, 1.0) for t in ("HalfCheetah", "Walker2d") for s in seeds]
 
 
+def _all_run(rows, value=1.0):
+    """``rows`` with seeds 1-2 on both tasks of every ingredient that has no run there, at ``value``
+    (C's 1.0: no gain), so that the rule, which waits for every ingredient, can be read."""
+    have = {r[1] for r in rows}
+    return rows + [
+        (t, lab, s, value)
+        for lab in ingredient_labels()
+        if lab not in have
+        for t in ("HalfCheetah", "Walker2d")
+        for s in (1, 2)
+    ]
+
+
 def test_every_ingredient_of_the_grid_is_screened():
     assert ingredient_labels() == [f"{C}_{n}" for n in ("ent_half", "crossq", "n3", "flash", "b512")]
 
@@ -71,13 +84,16 @@ def test_the_lines_order_the_ingredients_that_help_and_wait_for_missing_runs():
     for lab, v in ((N3, 1.2), (FLASH, 1.4)):
         rows += [(t, lab, s, v) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
     lines = "\n".join(ingredient_lines(_scores(rows), costs={N3: 1.1, FLASH: 1.0}))
+    assert f"waiting for runs of {C}_ent_half on HalfCheetah seed 1," in lines  # an ingredient not yet run
+    assert f"| `{C}_b512` | not yet |" in lines and "Combination order" not in lines
+    lines = "\n".join(ingredient_lines(_scores(_all_run(rows)), costs={N3: 1.1, FLASH: 1.0}))
     assert f"Combination order (the rule): `{FLASH}`, `{N3}`" in lines
     rows_missing = [r for r in rows if not (r[1] == N3 and r[0] == "Walker2d" and r[2] == 2)]
-    lines = "\n".join(ingredient_lines(_scores(rows_missing)))
+    lines = "\n".join(ingredient_lines(_scores(_all_run(rows_missing))))
     assert f"Not yet read: waiting for runs of {N3} on Walker2d seed 2" in lines
     worse = _base() + [(t, N3, s, 0.9) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
-    assert "no ingredient helps" in "\n".join(ingredient_lines(_scores(worse)))
-    ups2 = rows + [(t, UPS2_LABEL, s, 1.3) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
+    assert "no ingredient helps" in "\n".join(ingredient_lines(_scores(_all_run(worse))))
+    ups2 = _all_run(rows) + [(t, UPS2_LABEL, s, 1.3) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
     lines = "\n".join(ingredient_lines(_scores(ups2), costs={N3: 2.0, FLASH: 1.0}))
     assert f"Combination order (the rule): `{FLASH}`." in lines  # n3 at 2x does not beat two updates (+0.3)
     assert ingredient_lines(_scores(_base())) == []
@@ -116,7 +132,7 @@ def test_the_cost_file_gives_each_label_its_step_over_the_recipes(tmp_path):
     costs = load_ingredient_costs(tmp_path)
     assert costs == pytest.approx({C: 1.0, N3: 2.5, FLASH: 0.9})
     rows = _base() + [(t, lab, s, 1.2) for lab in (N3, FLASH) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
-    lines = "\n".join(ingredient_lines(_scores(rows), costs))
+    lines = "\n".join(ingredient_lines(_scores(_all_run(rows)), costs))
     assert f"| `{N3}` | HalfCheetah +0.200, +0.200; Walker2d +0.200, +0.200 | +0.200 | 2.50x |" in lines
     assert "it costs 2.50x; those runs are missing" in lines and "Combination order" not in lines
     assert f"Not yet read: waiting for the cost clause of `{N3}`." in lines  # the rule is not read without it
@@ -160,6 +176,7 @@ def test_the_combination_adds_ingredients_while_delta_grows_by_more_than_the_mar
     assert (names, waiting) == (["flash"], f"{C}_n3_flash")  # the label lists the grid's order
     assert delta == pytest.approx(0.4)  # FLASH's own Delta, read from its runs
     costs = {FLASH: 1.0, N3: 1.0, ENT: 1.0}
+    rows = _all_run(rows)
     assert "the cost clause of" in "\n".join(ingredient_lines(_scores(rows)))  # no costs: nothing combined
     lines = "\n".join(ingredient_lines(_scores(rows), costs))
     assert f"The combination so far: `{FLASH}`, Delta +0.400 (next run: `{C}_n3_flash`)" in lines

@@ -110,8 +110,8 @@ def ingredient_lines(scores: pd.DataFrame, costs: dict[str, float] | None = None
 def ingredient_reading(scores: pd.DataFrame, costs: dict[str, float] | None = None) -> tuple[list[str], str | None]:
     """``ingredient_lines`` and the label the verdict runs: the chosen combination, or None while the
     rule waits or when no ingredient helps."""
-    labels = [lab for lab in ingredient_labels() if lab in set(scores.label)]
-    if not labels:
+    labels = ingredient_labels()  # every ingredient of the table: the rule reads none before all have run
+    if not set(labels) & set(scores.label):
         return [], None
     costs = costs or {}
     lines = ["", "### The cheap ingredients: the screening (HalfCheetah and Walker2d, seeds 1-2)", ""]
