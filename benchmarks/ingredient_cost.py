@@ -66,7 +66,8 @@ def level_variants(labels=()) -> dict[str, tuple[str, dict]]:
     out = {"sac": ("sac", {}), "recipe (sac_ce_recipe)": ("sac_ce", dict(_RECIPE))}
     out.update({f"recipe+{k}": ("sac_ce", dict(_RECIPE, **v)) for k, v in RECIPE_INGREDIENTS_SETS.items()})
     out["recipe+updates_per_step=2"] = ("sac_ce", dict(_RECIPE, updates_per_step=2))
-    out.update({lab: v for lab, v in _combinations(labels).items() if lab not in level_labels().values()})
+    named = set(level_labels().values())  # a single ingredient's label is its row above
+    out.update({lab: v for lab, v in _combinations(labels).items() if lab not in named})
     return out
 
 

@@ -214,14 +214,18 @@ LEVEL_FRACTION = 0.9  # of a task's best published UTD-1 mean: "level with the b
 UTD1_AGENTS = ("FlashSAC", "DR.Q", "CrossQ", "MR.Q")  # published at one update per env step
 
 
+def utd1_at(published: pd.DataFrame, step: int) -> pd.DataFrame:
+    """The published UTD-1 agents' (``UTD1_AGENTS``) returns per seed at the evaluation nearest ``step``."""
+    from qbins.analysis.published import at_step  # published imports this module
+
+    return at_step(published[published.algorithm.isin(UTD1_AGENTS)], step)
+
+
 def best_utd1(published: pd.DataFrame, step: int = 100_000) -> dict[str, tuple[str, float]]:
     """Per task, the published UTD-1 agent (``UTD1_AGENTS``) with the highest mean over its seeds at
     the evaluation nearest ``step``, and that mean. ``published``: the reference table (columns
     source, algorithm, task, seed, step, value)."""
-    from qbins.analysis.published import at_step  # published imports this module
-
-    near = at_step(published[published.algorithm.isin(UTD1_AGENTS)], step)
-    means = near.groupby(["task", "algorithm"]).value.mean().reset_index()
+    means = utd1_at(published, step).groupby(["task", "algorithm"]).value.mean().reset_index()
     best = means.loc[means.groupby("task").value.idxmax()]
     return {r.task: (r.algorithm, float(r.value)) for r in best.itertuples()}
 
@@ -231,9 +235,7 @@ def utd1_beside_lines(ours: pd.DataFrame, published: pd.DataFrame, labels: list[
     kept to ``LEVEL_SEEDS``) beside every published UTD-1 agent's (``UTD1_AGENTS``) returns at its
     evaluation nearest ``step``, each "mean [95% CI] (seeds)"; a published agent without a curve on
     any of the tasks gets no column."""
-    from qbins.analysis.published import at_step  # published imports this module
-
-    near = at_step(published[published.algorithm.isin(UTD1_AGENTS)], step)
+    near = utd1_at(published, step)
     agents = [a for a in UTD1_AGENTS if a in set(near[near.task.isin(LEVEL_TASKS)].algorithm)]
     head = ["task", *(f"`{lab}`" for lab in labels), *agents]
     lines = ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -241,6 +243,31 @@ def utd1_beside_lines(ours: pd.DataFrame, published: pd.DataFrame, labels: list[
         cells = [mean_ci_cell(ours[(ours.task == task) & (ours.label == lab)].value.to_numpy()) for lab in labels]
         cells += [mean_ci_cell(near[(near.task == task) & (near.algorithm == a)].value.to_numpy()) for a in agents]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _level_table(ours: pd.DataFrame, best: dict[str, tuple[str, float]], shown: list[str]) -> list[str]:
+    """Markdown rows: per task and label of ``shown``, the mean with its 95% CI, the task's best
+    published UTD-1 mean (``best``) and the fraction of it, level at ``LEVEL_FRACTION`` or more."""
+    lines = [
+        "| task | label | mean [95% CI] (seeds) | best published UTD-1 | fraction | level |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task in LEVEL_TASKS:
+        who, ref = best.get(task, (None, float("nan")))
+        for lab in shown:
+            v = ours[(ours.task == task) & (ours.label == lab)].value.to_numpy()
+            if not v.size:
+                continue
+            frac = v.mean() / ref if who else float("nan")
+            lines.append(
+                f"| {task} | `{lab}` | {mean_ci_cell(v)} | "
+                + (
+                    f"{who} {ref:,.0f} | {frac:.2f} | {'yes' if frac >= LEVEL_FRACTION else 'no'} |"
+                    if who
+                    else "- | - | - |"
+                )
+            )
     return lines
 
 
@@ -268,25 +295,7 @@ def level_lines(
     if not shown:
         return []
     lines = ["", "### Level with the best UTD-1 agents (seeds 4-8, fresh for the screening)", ""]
-    lines += [
-        "| task | label | mean [95% CI] (seeds) | best published UTD-1 | fraction | level |",
-        "|---|---|---|---|---|---|",
-    ]
-    for task in LEVEL_TASKS:
-        who, ref = best.get(task, (None, float("nan")))
-        for lab in shown:
-            v = ours[(ours.task == task) & (ours.label == lab)].value.to_numpy()
-            if not v.size:
-                continue
-            frac = v.mean() / ref if who else float("nan")
-            lines.append(
-                f"| {task} | `{lab}` | {mean_ci_cell(v)} | "
-                + (
-                    f"{who} {ref:,.0f} | {frac:.2f} | {'yes' if frac >= LEVEL_FRACTION else 'no'} |"
-                    if who
-                    else "- | - | - |"
-                )
-            )
+    lines += _level_table(ours, best, shown)
     if published is not None:
         lines += utd1_beside_lines(ours, published, shown)
     if chosen is None or chosen not in shown:
