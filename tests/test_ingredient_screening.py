@@ -260,7 +260,7 @@ def test_the_verdict_reads_level_and_p_of_x_over_c_on_fresh_seeds_only():
     text = "\n".join(level_lines(worse, worse.assign(value=worse.value / 1000.0), best, X))
     assert "**P(X > C) = 0.00" in text and "below: README names the ingredients tried" in text
     text = "\n".join(level_lines(ours[ours.label == C], scores[scores.label == C], best, None))
-    assert f"| Walker2d | `{C}` |" in text and "The combination's verdict: not yet" in text
+    assert f"| Walker2d | `{C}` |" in text and "The combination's verdict: none (it runs once" in text
     assert level_lines(ours[ours.label == "other"], scores[scores.label == "other"], best, None) == []
 
 

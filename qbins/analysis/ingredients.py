@@ -299,7 +299,7 @@ def level_lines(
     if published is not None:
         lines += utd1_beside_lines(ours, published, shown)
     if chosen is None or chosen not in shown:
-        return [*lines, "", "The combination's verdict: not yet (the screening has not chosen one, or it has not run)."]
+        return [*lines, "", "The combination's verdict: none (it runs once the screening above chooses a combination)."]
     for task in LEVEL_TASKS:
         v = {lab: ours[(ours.task == task) & (ours.label == lab)].value.to_numpy() for lab in shown}
         tests = "; ".join(f"X vs `{lab}` {welch_cell(v[chosen], v[lab])}" for lab in shown if lab != chosen)
