@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from qbins.analysis.aggregate import AGGREGATE_MIN_SEEDS, probability_of_improvement, score_matrices
-from qbins.analysis.recipe import ABLATION_LABELS, mean_ci_cell, standing, welch_cell
+from qbins.analysis.recipe import ABLATION_LABELS, mean_ci_cell, standing, task_returns, welch_cell
 from qbins.errors import QbinsError
 from qbins.study.grid import RECIPE_INGREDIENTS_SETS, ingredient_label
 
@@ -240,7 +240,7 @@ def utd1_beside_lines(ours: pd.DataFrame, published: pd.DataFrame, labels: list[
     head = ["task", *(f"`{lab}`" for lab in labels), *agents]
     lines = ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for task in LEVEL_TASKS:
-        cells = [mean_ci_cell(ours[(ours.task == task) & (ours.label == lab)].value.to_numpy()) for lab in labels]
+        cells = [mean_ci_cell(task_returns(ours, task, lab)) for lab in labels]
         cells += [mean_ci_cell(near[(near.task == task) & (near.algorithm == a)].value.to_numpy()) for a in agents]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return lines
@@ -256,18 +256,14 @@ def _level_table(ours: pd.DataFrame, best: dict[str, tuple[str, float]], shown: 
     for task in LEVEL_TASKS:
         who, ref = best.get(task, (None, float("nan")))
         for lab in shown:
-            v = ours[(ours.task == task) & (ours.label == lab)].value.to_numpy()
+            v = task_returns(ours, task, lab)
             if not v.size:
                 continue
-            frac = v.mean() / ref if who else float("nan")
-            lines.append(
-                f"| {task} | `{lab}` | {mean_ci_cell(v)} | "
-                + (
-                    f"{who} {ref:,.0f} | {frac:.2f} | {'yes' if frac >= LEVEL_FRACTION else 'no'} |"
-                    if who
-                    else "- | - | - |"
-                )
-            )
+            level = "- | - | -"
+            if who:
+                frac = v.mean() / ref
+                level = f"{who} {ref:,.0f} | {frac:.2f} | {'yes' if frac >= LEVEL_FRACTION else 'no'}"
+            lines.append(f"| {task} | `{lab}` | {mean_ci_cell(v)} | {level} |")
     return lines
 
 
@@ -301,7 +297,7 @@ def level_lines(
     if chosen is None or chosen not in shown:
         return [*lines, "", "The combination's verdict: none (it runs once the screening above chooses a combination)."]
     for task in LEVEL_TASKS:
-        v = {lab: ours[(ours.task == task) & (ours.label == lab)].value.to_numpy() for lab in shown}
+        v = {lab: task_returns(ours, task, lab) for lab in shown}
         tests = "; ".join(f"X vs `{lab}` {welch_cell(v[chosen], v[lab])}" for lab in shown if lab != chosen)
         lines.append(f"{task}, Welch: {tests}.")
     pair = scores[scores.label.isin((chosen, base))]

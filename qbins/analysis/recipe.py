@@ -118,6 +118,11 @@ def returns_cell(v) -> str:
     return f"{s['mean']:,.0f} / {s['iqm']:,.0f} / {ci_text(s['ci_low'], s['ci_high'])} ({s['n']})"
 
 
+def task_returns(ours: pd.DataFrame, task: str, label: str) -> np.ndarray:
+    """One label's final returns on one task, a value per seed (``ours``: columns task, label, value)."""
+    return ours[(ours.task == task) & (ours.label == label)].value.to_numpy()
+
+
 def mean_ci_cell(v) -> str:
     """Final returns as "mean [95% CI of the mean] (seeds)"; "-" for none."""
     if not len(v):
@@ -321,7 +326,7 @@ def untuned_lines(ours: pd.DataFrame, published: dict[str, list[tuple[str, float
         "|---|" + "---|" * (len(labels) + len(UNTUNED_OTHERS) + 1),
     ]  # fmt: skip
     for task in tasks:
-        v = {lab: ours[(ours.task == task) & (ours.label == lab)].value.to_numpy() for lab in labels}
+        v = {lab: task_returns(ours, task, lab) for lab in labels}
         pub = ", ".join(f"{name} {m:,.0f}" for name, m in (published or {}).get(task, [])) or "-"
         lines.append(
             f"| {task} | " + " | ".join(mean_ci_cell(v[lab]) for lab in labels) + " | "
