@@ -183,11 +183,6 @@ def random_episodes(study) -> dict[str, np.ndarray]:
     return {env: g.value.to_numpy(float) for env, g in ret.groupby("env")}
 
 
-def random_returns(study) -> dict[str, float]:
-    """Per task, the mean return of the study's warm-up episodes (the 0 of the paper tasks' normalisation)."""
-    return {env: float(v.mean()) for env, v in random_episodes(study).items()}
-
-
 SEPARATED_ALPHA = 0.05  # a task enters the aggregates when some agent beats random play at this level
 
 
