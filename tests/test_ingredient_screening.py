@@ -96,6 +96,9 @@ def test_the_lines_order_the_ingredients_that_help_and_wait_for_missing_runs():
     ups2 = _all_run(rows) + [(t, UPS2_LABEL, s, 1.3) for t in ("HalfCheetah", "Walker2d") for s in (1, 2)]
     lines = "\n".join(ingredient_lines(_scores(ups2), costs={N3: 2.0, FLASH: 1.0}))
     assert f"Combination order (the rule): `{FLASH}`." in lines  # n3 at 2x does not beat two updates (+0.3)
+    ref = f"| `{UPS2_LABEL}` | HalfCheetah +0.300, +0.300; Walker2d +0.300, +0.300 | +0.300 | 2.50x | the reference"
+    costs = {N3: 2.0, FLASH: 1.0, UPS2_LABEL: 2.5}
+    assert ref in "\n".join(ingredient_lines(_scores(ups2), costs))  # its own gains and cost beside the others'
     assert ingredient_lines(_scores(_base())) == []
 
 

@@ -86,7 +86,7 @@ def read_ingredient(gains: dict[str, list[float]], cost: float | None, ups2_delt
     """The screening's rule for one ingredient: (Delta, verdict). Delta is the mean gain over every
     (task, seed) pair; it helps at Delta > 0.05 with a positive mean gain on each task; costing more
     than 1.5x the recipe's learning step (``cost``, a ratio), it must also beat two updates per step."""
-    delta = float(np.mean([x for d in gains.values() for x in d]))
+    delta = _mean_gain(gains)
     helps = delta > INGREDIENT_MARGIN and all(np.mean(d) > 0 for d in gains.values())
     if not helps:
         return delta, "does not help"
@@ -115,7 +115,8 @@ def ingredient_reading(scores: pd.DataFrame, costs: dict[str, float] | None = No
         return [], None
     costs = costs or {}
     lines = ["", "### The cheap ingredients: the screening (HalfCheetah and Walker2d, seeds 1-2)", ""]
-    ups2_delta = _delta(scores, UPS2_LABEL)
+    ups2_gains, ups2_missing = ingredient_gain(scores, UPS2_LABEL)
+    ups2_delta = None if ups2_missing else _mean_gain(ups2_gains)
     lines += ["| label | gains (per task, per seed) | Delta | cost | reading |", "|---|---|---|---|---|"]
     helping = {}
     waiting, pending = [], []
@@ -126,15 +127,14 @@ def ingredient_reading(scores: pd.DataFrame, costs: dict[str, float] | None = No
             lines.append(f"| `{lab}` | not yet | | | |")
             continue
         delta, verdict = read_ingredient(gains, costs.get(lab), ups2_delta)
-        cells = "; ".join(f"{t} {', '.join(f'{x:+.3f}' for x in d)}" for t, d in gains.items())
-        cost = f"{costs[lab]:.2f}x" if lab in costs else "-"
-        lines.append(f"| `{lab}` | {cells} | {delta:+.3f} | {cost} | {verdict} |")
+        lines.append(f"| `{lab}` | {_gain_cells(gains)} | {delta:+.3f} | {_cost_cell(costs, lab)} | {verdict} |")
         if verdict == "helps":
             helping[lab] = delta
         elif verdict.startswith("helps if"):  # its cost clause cannot be read yet
             pending.append(lab)
     if ups2_delta is not None:
-        lines.append(f"| `{UPS2_LABEL}` (the reference) | | {ups2_delta:+.3f} | | |")
+        cells, cost = _gain_cells(ups2_gains), _cost_cell(costs, UPS2_LABEL)
+        lines.append(f"| `{UPS2_LABEL}` | {cells} | {ups2_delta:+.3f} | {cost} | the reference: two updates per step |")
     if waiting or pending:
         why = [f"runs of {', '.join(dict.fromkeys(waiting))}"] if waiting else []
         why += [f"the cost clause of {', '.join(f'`{lab}`' for lab in pending)}"] if pending else []
@@ -165,7 +165,19 @@ def _delta(scores: pd.DataFrame, label: str) -> float | None:
     """``label``'s Delta over the recipe (its mean gain over every (task, seed) pair of the screening's
     seed rule), or None while a run it needs is missing."""
     gains, missing = ingredient_gain(scores, label)
-    return None if missing else float(np.mean([x for v in gains.values() for x in v]))
+    return None if missing else _mean_gain(gains)
+
+
+def _mean_gain(gains: dict[str, list[float]]) -> float:
+    return float(np.mean([x for v in gains.values() for x in v]))
+
+
+def _gain_cells(gains: dict[str, list[float]]) -> str:
+    return "; ".join(f"{t} {', '.join(f'{x:+.3f}' for x in d)}" for t, d in gains.items())
+
+
+def _cost_cell(costs: dict[str, float], label: str) -> str:
+    return f"{costs[label]:.2f}x" if label in costs else "-"
 
 
 def combination(scores: pd.DataFrame, order: list[str]) -> tuple[list[str], float, list[str], str | None]:
