@@ -228,7 +228,7 @@ def ablation_lines(ours: pd.DataFrame, scores: pd.DataFrame) -> list[str]:
         "|---|---|---|" + "---|" * len(ABLATION_TASKS),
     ]
     for r, lab in roles.items():
-        runs = [ours[(ours.label == lab) & (ours.task == t)].value.to_numpy() for t in ABLATION_TASKS]
+        runs = [task_returns(ours, t, lab) for t in ABLATION_TASKS]
         cells = [returns_cell(v) if v.size else "-" for v in runs]
         lines.append(f"| {r} | `{lab}` | {have[r]} of {need} | " + " | ".join(cells) + " |")
     missing = [f"{r} ({have[r]} of {need})" for r in roles if have[r] < need]
@@ -244,7 +244,7 @@ def ablation_lines(ours: pd.DataFrame, scores: pd.DataFrame) -> list[str]:
     ]
     lines += ["", *aggregate_table_lines(agg), ""]
     for t in ABLATION_TASKS:
-        v = {r: ours[(ours.task == t) & (ours.label == lab)].value.to_numpy() for r, lab in roles.items()}
+        v = {r: task_returns(ours, t, lab) for r, lab in roles.items()}
         tests = "; ".join(f"{a} vs {b} {welch_cell(v[a], v[b])}" for a, b in ("CN", "NM", "SM", "CM"))
         lines.append(f"{t}, Welch: {tests}.")
     return [*lines, "", f"**Reading (the rule): {read_ablation(p)}.**"]
@@ -270,8 +270,7 @@ def fresh_verdict_lines(ours: pd.DataFrame, scores: pd.DataFrame, chosen: str = 
     lines = ["", f"### The verdict on fresh seeds: {chosen} against {control}", ""]
     rows = []
     for task in FRESH_SEEDS:
-        g = ours[ours.task == task]
-        a, b = (g[g.label == lab].value.to_numpy() for lab in (chosen, control))
+        a, b = (task_returns(ours, task, lab) for lab in (chosen, control))
         if a.size and b.size:
             seeds = f"{min(FRESH_SEEDS[task])}-{max(FRESH_SEEDS[task])}"
             rows.append(f"| {task} ({seeds}) | {returns_cell(a)} | {returns_cell(b)} | {welch_cell(a, b)} |")
