@@ -119,6 +119,24 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+VERSIONED = ("torch", "numpy", "gymnasium", "mujoco", "dm_control", "shimmy")
+
+
+def package_versions() -> dict[str, str | None]:
+    """The versions a run's numbers depend on: python and the simulator stack (None where a package
+    is not installed), recorded in summary.json and study.json so that runs on other versions show."""
+    import platform
+    from importlib import metadata
+
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def cpu_flags() -> str:
     """The CPU features that set matmul speed (AVX2, AVX-512, AVX512-BF16, AMX), space-separated; two
     CPUs with one model name (e.g. "AMD EPYC") can differ in them. Empty off Linux."""

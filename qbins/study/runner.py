@@ -27,6 +27,7 @@ import pandas as pd
 
 from qbins import io
 from qbins.errors import QbinsError
+from qbins.evaluation import package_versions
 from qbins.study.display import Display
 from qbins.study.executors import local, ray_executor, run_one, run_population  # noqa: F401 (run_one: public)
 from qbins.study.grid import RunSpec
@@ -121,6 +122,8 @@ def _row(spec: RunSpec, out: Path, result: dict[str, Any]) -> dict[str, Any]:
         "overrides": json.dumps(dict(spec.overrides)),
     }
     result = {k: v for k, v in result.items() if k not in ("traceback", "agent", "env", "seed")}
+    if isinstance(result.get("versions"), dict):  # one CSV cell: the JSON of summary.json's record
+        result["versions"] = json.dumps(result["versions"], sort_keys=True)
     return {**meta, **result}
 
 
@@ -162,7 +165,12 @@ def _write_study_json(out: Path, specs: list[RunSpec], executor: str, study: str
         pass
     for s in specs:
         runs[s.name] = asdict(s)
-    index = {"runs": list(runs.values()), "executor": executor, "studies": list(dict.fromkeys([*studies, study]))}
+    index = {
+        "runs": list(runs.values()),
+        "executor": executor,
+        "studies": list(dict.fromkeys([*studies, study])),
+        "versions": package_versions(),  # of the invocation that wrote it; each run's own are in its summary
+    }
     io.write_json(out / "study.json", index)
 
 

@@ -22,6 +22,7 @@ from qbins.evaluation import (
     cpu_model,
     loss_stability,
     machine_load,
+    package_versions,
     q_accuracy,
     run_episodes,
 )
@@ -259,6 +260,7 @@ def summarise(cfg: Config, state: LoopState, clock: Clock, agent, eval_env) -> d
         "device": str(agent.device),
         "cpu": cpu_model(),
         "cpu_flags": cpu_flags(),
+        "versions": package_versions(),
         "qbins_version": code_version(),
         "torch_threads": torch.get_num_threads(),
         **load_summary(state),
