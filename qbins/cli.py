@@ -163,6 +163,57 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _verdict(args: argparse.Namespace) -> int:
+    from qbins.analysis.verdict import verdict, verdict_markdown
+
+    if not Path(args.study_dir).is_dir():
+        raise QbinsError(f"study directory {args.study_dir!r} does not exist")
+    result = verdict(args.study_dir)
+    if args.json:
+        print(json.dumps(result, indent=1, allow_nan=True))
+    else:
+        print(verdict_markdown(result, args.comparison), end="")
+    return 0
+
+
+def _docs(args: argparse.Namespace) -> int:
+    from qbins.analysis.docblocks import default_pages, update
+
+    pages = [Path(p) for p in args.pages] or default_pages(Path.cwd())
+    missing = [str(p) for p in pages if not p.is_file()]
+    if missing:
+        raise QbinsError(f"no such page {missing[0]!r}: give Markdown files (default: README.md and docs/**/*.md here)")
+    if not pages:
+        raise QbinsError("no page here holds a '<!-- qbins:verdict DIR -->' block: run from the repository root")
+    differ = update(pages, write=args.write)
+    if args.write:
+        print(f"qbins docs: {len(differ)} blocks rewritten in {len(pages)} pages")
+        return 0
+    if differ:
+        print(f"qbins docs: {differ[0]} differs from what `qbins verdict` prints now (`qbins docs --write` rewrites it)"
+              + (f"; {len(differ) - 1} more" if len(differ) > 1 else ""), file=sys.stderr)  # fmt: skip
+        return 1
+    print(f"qbins docs: every block of {len(pages)} pages is what the engine prints")
+    return 0
+
+
+def _plan_check(specs, out: str, outside: bool) -> None:
+    """A study directory with a plan refuses runs on seeds none of its roles declares for that task."""
+    from qbins.analysis.plan import PLAN_FILE, load_plan
+
+    if outside or not (Path(out) / PLAN_FILE).is_file():
+        return
+    plan = load_plan(Path(out) / PLAN_FILE)
+    for s in specs:
+        task = s.env.split("-")[0]
+        if s.seed not in plan.declared(task):
+            declared = sorted(plan.declared(task))
+            raise QbinsError(
+                f"run {s.name} uses seed {s.seed}, which no role of {Path(out) / PLAN_FILE} declares on {task} "
+                f"(declared: {declared or 'none'}): add it to the plan first, or pass --outside-plan"
+            )
+
+
 def _study(args: argparse.Namespace) -> int:
     from qbins.config import parse_sets
     from qbins.study import expand, parse_seeds, run_study
@@ -178,6 +229,7 @@ def _study(args: argparse.Namespace) -> int:
         labels=getattr(args, "labels", None),
     )
     out = args.out or f"runs/study-{args.preset or 'custom'}" + ("" if args.study == "main" else f"-{args.study}")
+    _plan_check(specs, out, getattr(args, "outside_plan", False))
     if args.dry_run:
         for s in specs:
             print(s.name)
@@ -412,6 +464,11 @@ def _add_study(sub) -> None:
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     st.add_argument("--dry-run", action="store_true", help="list the runs, do not train")
     st.add_argument(
+        "--outside-plan", action="store_true",
+        help="run seeds that the study's plan (OUT/plan.toml) declares for no role "
+        "(`qbins verdict` shows them apart, never pooled)",
+    )  # fmt: skip
+    st.add_argument(
         "--rerun-changed",
         action="store_true",
         help="redo finished runs whose config.json differs from the grid's (default: refuse)",
@@ -472,6 +529,21 @@ def _add_analysis(sub) -> None:
         help="studies whose runs join the comparison under their own labels (e.g. the committed sac beside new agents)",
     )
     cp.set_defaults(func=_compare)
+
+    v = sub.add_parser(
+        "verdict", help="read a study by its plan (DIR/plan.toml): each comparison's seeds, statistics, word"
+    )
+    v.add_argument("study_dir")
+    v.add_argument("--json", action="store_true", help="print the verdict as JSON")
+    v.add_argument("--comparison", default=None, metavar="ID", help="print only this comparison")
+    v.set_defaults(func=_verdict)
+
+    dc = sub.add_parser("docs", help="rewrite or check the '<!-- qbins:verdict DIR -->' blocks of Markdown pages")
+    g = dc.add_mutually_exclusive_group(required=True)
+    g.add_argument("--write", action="store_true", help="rewrite every block with what the engine prints now")
+    g.add_argument("--check", action="store_true", help="exit 1 naming the first block that differs")
+    dc.add_argument("pages", nargs="*", help="Markdown files (default: README.md and docs/**/*.md that hold blocks)")
+    dc.set_defaults(func=_docs)
 
 
 def _add_bench(sub) -> None:
