@@ -325,7 +325,10 @@ def build_parser() -> argparse.ArgumentParser:
     from qbins import __version__
 
     p = argparse.ArgumentParser(prog="qbins", description="Classification critics for continuous-control RL.")
-    p.add_argument("--version", action="version", version=f"qbins {__version__}")
+    from qbins.evaluation import package_versions
+
+    stack = ", ".join(f"{k} {v or '-'}" for k, v in package_versions().items())
+    p.add_argument("--version", action="version", version=f"qbins {__version__} ({stack})")
     sub = p.add_subparsers(dest="command", required=True)
     for add in (_add_train, _add_evaluate, _add_export, _add_study, _add_analysis, _add_bench):
         add(sub)

@@ -49,6 +49,14 @@ def normalise(scores: pd.DataFrame, random: dict[str, float], reference: dict[st
     return out
 
 
+def at_step(table: pd.DataFrame, step: int) -> pd.DataFrame:
+    """Per (source, algorithm, task, seed) the evaluation nearest to ``step`` (SimbaV2's SAC evaluates
+    every 16,666 steps: its 100k point is step 99,996), with the step it used."""
+    t = table.assign(gap=(table.step - step).abs())
+    idx = t.groupby(["source", "algorithm", "task", "seed"]).gap.idxmin()
+    return t.loc[idx].drop(columns="gap").reset_index(drop=True)
+
+
 def score_matrices(scores: pd.DataFrame) -> tuple[dict[str, np.ndarray], list[str], int]:
     """``{label: (runs, tasks)}`` from long scores (task, label, seed, value) for the labels that ran
     every task; each label keeps, on every task, as many seeds as it has on its task with the fewest

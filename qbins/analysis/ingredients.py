@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from qbins.analysis.aggregate import AGGREGATE_MIN_SEEDS, probability_of_improvement, score_matrices
+from qbins.analysis.aggregate import AGGREGATE_MIN_SEEDS, at_step, probability_of_improvement, score_matrices
 from qbins.analysis.recipe import ABLATION_LABELS, mean_ci_cell, standing, task_returns, welch_cell
 from qbins.errors import QbinsError
 from qbins.study.grid import RECIPE_INGREDIENTS_SETS, ingredient_label
@@ -228,7 +228,6 @@ UTD1_AGENTS = ("FlashSAC", "DR.Q", "CrossQ", "MR.Q")  # published at one update 
 
 def utd1_at(published: pd.DataFrame, step: int) -> pd.DataFrame:
     """The published UTD-1 agents' (``UTD1_AGENTS``) returns per seed at the evaluation nearest ``step``."""
-    from qbins.analysis.published import at_step  # published imports this module
 
     return at_step(published[published.algorithm.isin(UTD1_AGENTS)], step)
 

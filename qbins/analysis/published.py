@@ -13,9 +13,10 @@ from pathlib import Path
 import pandas as pd
 
 from qbins.analysis import stats
-from qbins.analysis.aggregate import (  # noqa: F401 (normalise, aggregates: also read from here)
+from qbins.analysis.aggregate import (  # noqa: F401 (normalise, aggregates, at_step: also read from here)
     AGGREGATE_MIN_SEEDS,
     aggregates,
+    at_step,
     normalise,
     performance_profile,
     probability_of_improvement,
@@ -70,14 +71,6 @@ def load_published(folder: str | Path = DEFAULT_DIR, name: str = "mujoco-publish
     if found - named:
         raise QbinsError(f"{name}.csv has curves without provenance: {sorted(found - named)}")
     return table, prov
-
-
-def at_step(table: pd.DataFrame, step: int) -> pd.DataFrame:
-    """Per (source, algorithm, task, seed) the evaluation nearest to ``step`` (SimbaV2's SAC evaluates
-    every 16,666 steps: its 100k point is step 99,996), with the step it used."""
-    t = table.assign(gap=(table.step - step).abs())
-    idx = t.groupby(["source", "algorithm", "task", "seed"]).gap.idxmin()
-    return t.loc[idx].drop(columns="gap").reset_index(drop=True)
 
 
 def summary(values) -> dict[str, float]:
@@ -309,8 +302,19 @@ def mujoco_report(
             *_aggregate_lines(ours, meta, reference, figure, markdown, load_ingredient_costs(study_dir), published),
             "",
             *_cost_lines(ours),
+            *_plan_lines(Path(study_dir)),
         ]
     )
+
+
+def _plan_lines(study_dir: Path) -> list[str]:
+    """The study's verdict by its plan (``qbins verdict``), where the study has one."""
+    from qbins.analysis.plan import PLAN_FILE
+    from qbins.analysis.verdict import verdict, verdict_markdown
+
+    if not (study_dir / PLAN_FILE).is_file():
+        return []
+    return ["", *verdict_markdown(verdict(study_dir)).splitlines()]
 
 
 def _cost_lines(ours: pd.DataFrame) -> list[str]:

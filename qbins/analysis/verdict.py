@@ -306,7 +306,8 @@ def _beside(plan: Plan, tasks: list[str]) -> dict[str, list[list]]:
     """Per task, the published algorithms the plan places beside (mean at ``plan.step``, seeds)."""
     if not plan.beside:
         return {}
-    from qbins.analysis.published import at_step, load_published
+    from qbins.analysis.aggregate import at_step
+    from qbins.analysis.published import load_published
 
     published, _ = load_published()
     near = at_step(published[published.algorithm.isin(plan.beside)], plan.step)
