@@ -11,6 +11,7 @@ returns = run.evaluate(episodes=100)  # deterministic test episodes
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -24,7 +25,7 @@ from qbins import io
 from qbins.agents import Agent, build_agent
 from qbins.config import Config, load_config, resolve, whole_number
 from qbins.envs import announce_import, make_env
-from qbins.errors import QbinsError
+from qbins.errors import QbinsError, QbinsWarning
 from qbins.evaluation import evaluate_agent
 from qbins.training import RESUME_FILE, TEST_SEED_OFFSET, load_into, load_torch
 from qbins.training import train as _train
@@ -69,7 +70,8 @@ class Run:
         test = f", test return {ret:.1f} over {s.get('eval_episodes')} episodes" if isinstance(ret, float) else ""
         where = f", path={str(self.path)!r}" if self.path is not None else ""
         steps = s.get("total_steps", self.config.steps)
-        done = f"{steps:,} steps" if self.finished else f"unfinished at step {steps:,} of {self.config.steps:,}"
+        target = s.get("target_steps", self.config.steps)
+        done = f"{steps:,} steps" if self.finished else f"unfinished at step {steps:,} of {target:,}"
         if "snapshot_step" in s:
             done = f"snapshot at step {steps:,} of {self.config.steps:,}"
         return f"Run({self.config.agent} on {self.config.env}, seed {self.config.seed}, {done}{test}{where})"
@@ -167,6 +169,10 @@ def _user_id(name: str) -> str:
     return f"qbins-user/{name}{sum(1 for k in gym.registry if k.startswith(f'qbins-user/{name}'))}-v0"
 
 
+REMAKE_FAILURES = (gym.error.Error, TypeError, ValueError, ImportError, AttributeError, KeyError)
+_WARNED: set[str] = set()
+
+
 def _register_spec(spec, name: str) -> str | None:
     """Register an instance's spec under a new id (its time limit, kwargs and wrappers, so that
     ``gym.make`` remakes it and ``gamma=auto`` reads its own time limit); None where it cannot be
@@ -176,8 +182,15 @@ def _register_spec(spec, name: str) -> str | None:
     gym.register(id=new_id, **{k: getattr(spec, k) for k in keep})
     try:
         gym.make(new_id).close()
-    except Exception:
+    except REMAKE_FAILURES:  # a spec that does not record how to make its env (e.g. a wrapper's arguments)
         del gym.registry[new_id]
+        return None
+    except Exception as e:  # the env's own code failed: say so once, then fall back to a deep copy
+        del gym.registry[new_id]
+        msg = f"env {name} could not be made again from its spec ({type(e).__name__}: {e}); qbins deep-copies it"
+        if msg not in _WARNED:
+            _WARNED.add(msg)
+            warnings.warn(msg, QbinsWarning, stacklevel=4)
         return None
     return new_id
 
@@ -277,7 +290,8 @@ def resume(
     is extended to ``steps`` in all with its replay buffer, optimisers, RNG streams and schedules,
     like SB3's ``learn(..., reset_num_timesteps=False)``: extending a 2,000-step run to 4,000 gives
     the 4,000-step run bit for bit, unless something in its config was decided for the earlier
-    budget (``compile="auto"``, which is then kept and said).
+    budget (``compile="auto"``, which is then kept and said); a run whose learning rate decays over its
+    budget (``lr_end_scale`` != 1) is not extended (QbinsError): its decay would restart.
 
     Nothing in ``run_dir`` changes until the run has loaded and is about to take its first step: a
     resume.pt that cannot be read or does not fit leaves every file as it was. During an extension
@@ -296,6 +310,12 @@ def resume(
     finished = (path / "summary.json").is_file()
     if finished:
         _check_extension(path, cfg, steps)
+    if steps is not None and steps != cfg.steps and cfg.lr_end_scale != 1.0:
+        raise QbinsError(
+            f"cannot extend {str(path)!r} to {steps:,} steps: its learning-rate schedule (lr_end_scale="
+            f"{cfg.lr_end_scale}) decays over its {cfg.steps:,}-step budget, so the extension would not be the "
+            f"straight {steps:,}-step run; train a new run with steps={steps:,} (or one with lr_end_scale=1)"
+        )
     extended = steps is not None and steps != cfg.steps
     cfg = cfg.replace(steps=steps) if extended else cfg
 
@@ -339,7 +359,17 @@ def load(run_dir: str | Path, env: EnvLike | None = None, step: int | None = Non
         summary = io.read_json(path / "summary.json")
     else:
         summary = {"unfinished": True, "total_steps": int(saved["loop"]["step"]), "agent": cfg.agent, "env": cfg.env}
+        summary["target_steps"] = _target_steps(path, cfg)
     return Run(cfg, agent, summary, path, env_id(env) if env is not None else None)
+
+
+def _target_steps(path: Path, cfg: Config) -> int:
+    """The budget an unfinished run was asked for: its config.json's (an extension writes the new
+    budget there before its first checkpoint, so resume.pt may still hold the earlier one)."""
+    try:
+        return int(io.read_json(path / "config.json")["steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return cfg.steps
 
 
 def _agent_from(ckpt: dict[str, Any], where: Path) -> tuple[Config, Agent]:

@@ -124,9 +124,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     run = api.load(args.run_dir, env=args.env, step=args.step)
     if not run.finished:
-        at = run.summary["total_steps"]
+        at, target = run.summary["total_steps"], run.summary.get("target_steps", run.config.steps)
         print(
-            f"qbins: {args.run_dir} is unfinished: evaluating its policy at step {at:,} of {run.config.steps:,} "
+            f"qbins: {args.run_dir} is unfinished: evaluating its policy at step {at:,} of {target:,} "
             "(its resume.pt; qbins train --resume RUN_DIR continues it)",
             file=sys.stderr,
         )

@@ -137,3 +137,29 @@ def test_a_buffer_that_never_wrapped_loads_into_a_larger_one_as_if_it_had_been_l
 def test_a_wrapped_buffer_does_not_load_into_another_capacity():
     with pytest.raises(ValueError, match="wrapped .*capacity 5.* capacity 8"):
         ReplayBuffer(8, 2, 1, 0.99).load_state_dict(_filled(5, 7).state_dict())
+
+
+@pytest.mark.parametrize("kill", [False, True])
+def test_a_run_whose_learning_rate_decays_over_its_budget_is_not_extended(tmp_path, kill):
+    """lr_end_scale lays its decay over the budget known at the start: extending 300 -> 500 steps would
+    jump the factor back up at step 301, unlike the straight 500-step run; refused, files untouched."""
+    sets = {**BASE, "lr_end_scale": 0.5, "keep_resume": True, "eval_every": 0}
+    qbins.train("sac", "Pendulum-v1", steps=300, out=tmp_path / "r", progress=False, **sets)
+    if kill:  # as if killed before the end: the same refusal for a new budget
+        (tmp_path / "r" / "summary.json").unlink()
+    before = {p.name: p.read_bytes() for p in (tmp_path / "r").iterdir() if p.is_file()}
+    with pytest.raises(QbinsError, match=r"lr_end_scale=0.5\) decays over its 300-step budget"):
+        qbins.resume(tmp_path / "r", steps=500, progress=False)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "r").iterdir() if p.is_file()} == before
+
+
+def test_an_extension_killed_before_its_first_checkpoint_reports_the_budget_asked_for(tmp_path):
+    from qbins.training.rundir import reopen_finished_run
+
+    qbins.train("sac", "Pendulum-v1", steps=300, out=tmp_path / "r", progress=False, keep_resume=True, **BASE)
+    # what resume(steps=500) does before its first step, then killed: resume.pt still holds 300
+    reopen_finished_run(tmp_path / "r")
+    cfg = io.read_json(tmp_path / "r" / "config.json")
+    io.write_json(tmp_path / "r" / "config.json", {**cfg, "steps": 500})
+    run = qbins.load(tmp_path / "r")
+    assert not run.finished and "unfinished at step 300 of 500" in repr(run)

@@ -58,3 +58,50 @@ def test_an_instance_run_predicts_with_the_env_given():
     assert run.predict(obs).shape == (1,)
     with pytest.raises(qbins.QbinsError, match="episodes=0 is invalid"):
         run.evaluate(episodes=0)
+
+
+class _BreaksWhenRemade:
+    """An env whose own code fails when made a second time (a flag set after the first)."""
+
+    made = 0
+
+    def __new__(cls, *args, **kwargs):
+        from gymnasium.envs.classic_control import PendulumEnv
+
+        cls.made += 1
+        if cls.made > 1:
+            raise RuntimeError("simulator licence already in use")
+        return PendulumEnv()
+
+
+def test_an_env_that_fails_when_remade_from_its_spec_warns_once_and_is_deep_copied():
+    import warnings
+
+    import gymnasium as gym
+
+    from qbins.api import env_id
+    from qbins.errors import QbinsWarning
+
+    gym.register(id="qbins-test/BreaksWhenRemade-v0", entry_point=_BreaksWhenRemade, max_episode_steps=200)
+    env = gym.make("qbins-test/BreaksWhenRemade-v0", max_episode_steps=50)  # a spec unlike the registered one
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        first, second = env_id(env), env_id(env)
+    ours = [w for w in caught if issubclass(w.category, QbinsWarning)]
+    assert len(ours) == 1 and "RuntimeError: simulator licence already in use" in str(ours[0].message)
+    assert first.startswith("qbins-user/") and second.startswith("qbins-user/")
+    assert gym.make(first).reset(seed=0)[0].shape == (3,)  # made from a deep copy, not from the spec
+
+
+def test_an_env_remade_from_its_spec_gives_no_warning():
+    import warnings
+
+    import gymnasium as gym
+
+    from qbins.api import env_id
+
+    env = gym.make("Pendulum-v1", max_episode_steps=50)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        new = env_id(env)
+    assert gym.make(new).spec.max_episode_steps == 50
