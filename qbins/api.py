@@ -340,6 +340,8 @@ def load(run_dir: str | Path, env: EnvLike | None = None, step: int | None = Non
     path = Path(run_dir)
     if not path.is_dir():
         raise QbinsError(f"run directory {str(path)!r} does not exist")
+    for name in ("config.json", "summary.json"):
+        _check_json(path / name)
     if step is not None:
         return _load_snapshot(path, step, env)
     finished = (path / "summary.json").is_file()
@@ -361,6 +363,16 @@ def load(run_dir: str | Path, env: EnvLike | None = None, step: int | None = Non
         summary = {"unfinished": True, "total_steps": int(saved["loop"]["step"]), "agent": cfg.agent, "env": cfg.env}
         summary["target_steps"] = _target_steps(path, cfg)
     return Run(cfg, agent, summary, path, env_id(env) if env is not None else None)
+
+
+def _check_json(file: Path) -> None:
+    """A run file that is there but cannot be read (e.g. truncated) is a QbinsError naming it."""
+    if not file.is_file():
+        return
+    try:
+        io.read_json(file)
+    except (OSError, ValueError) as e:
+        raise QbinsError(f"{str(file)!r} cannot be read ({type(e).__name__}: {e}): damaged run directory") from None
 
 
 def _target_steps(path: Path, cfg: Config) -> int:

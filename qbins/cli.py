@@ -321,10 +321,18 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors as one line (``qbins <command>: error: ...``) and exit 2: the usage
+    block argparse prints first is left to ``--help``."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from qbins import __version__
 
-    p = argparse.ArgumentParser(prog="qbins", description="Classification critics for continuous-control RL.")
+    p = _Parser(prog="qbins", description="Classification critics for continuous-control RL.")
     from qbins.evaluation import package_versions
 
     stack = ", ".join(f"{k} {v or '-'}" for k, v in package_versions().items())

@@ -191,3 +191,35 @@ def test_reproduce_runs_the_preset_study_then_its_report(tmp_path, monkeypatch):
     specs, where = calls["study"]
     assert specs == expand(preset="quick") and where == out
     assert calls["report"].study_dir == out and calls["report"].out == str(tmp_path / "q" / "report")
+
+
+def test_bad_flags_and_unwritable_outs_are_one_line_and_exit_2(tmp_path, capsys):
+    """argparse's usage block is not printed before the error; an --out the system refuses (no such
+    parent under /proc, a file as parent) is named in one line, with nothing written."""
+    for argv in (["train", "--steps", "1e5x", "--out", str(tmp_path / "a")], ["frob"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "usage:" not in err
+    (tmp_path / "f").write_text("")
+    for out in ("/proc/qbins-nope/run", str(tmp_path / "f" / "run")):
+        assert main(["train", "--steps", "300", "--set", "warmup_steps=100", "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"qbins: error: --out {out!r} cannot be written") and len(err.strip().splitlines()) == 1
+        assert main(["study", "--preset", "smoke", "--out", out]) == 2
+        assert "cannot be created" in capsys.readouterr().err
+
+
+def test_evaluate_names_a_truncated_run_file(tmp_path, capsys):
+    import qbins
+
+    qbins.train("ce", "Pendulum-v1", steps=300, warmup_steps=100, batch_size=16, hidden=(16,), test_episodes=1,
+                q_episodes=0, eval_every=0, out=tmp_path / "r", progress=False)  # fmt: skip
+    for name in ("config.json", "summary.json"):
+        f = tmp_path / "r" / name
+        whole = f.read_text()
+        f.write_text(whole[: len(whole) // 2])
+        assert main(["evaluate", str(tmp_path / "r"), "--episodes", "1"]) == 2
+        err = capsys.readouterr().err
+        assert f"{str(f)!r} cannot be read" in err and len(err.strip().splitlines()) == 1
+        f.write_text(whole)

@@ -207,7 +207,12 @@ def run_study(
     if out.exists() and not out.is_dir():
         raise QbinsError(f"study directory {str(out)!r} is a file: give a directory")
     changed = check_settings(specs, out, rerun_changed) if out.is_dir() else []
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise QbinsError(
+            f"--out {str(out)!r} cannot be created ({e.strerror or type(e).__name__}): give a writable directory"
+        ) from None
     with study_lock(out):
         for spec in changed:
             shutil.rmtree(spec.path(out))

@@ -3,6 +3,7 @@ writing a finished run's files, and the checkpoint of an agent."""
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -28,12 +29,12 @@ RUN_FILES = (
 
 
 def prepare_run_dir(out: Path, overwrite: bool) -> None:
-    """Refuse a directory that already holds a run (unless ``overwrite``: then remove its run files)."""
-    if not out.exists():
-        return
-    io.remove_stale_temps(out)
-    if not out.is_dir():
+    """Refuse a directory that already holds a run (unless ``overwrite``: then remove its run files),
+    and one that cannot be created or written (one line naming it, before anything is written)."""
+    if out.exists() and not out.is_dir():
         raise QbinsError(f"--out {str(out)!r} is a file: give a directory")
+    _check_writable(out)
+    io.remove_stale_temps(out)
     found = [name for name in RUN_FILES if (out / name).exists()]
     if found and not overwrite:
         raise QbinsError(
@@ -43,6 +44,21 @@ def prepare_run_dir(out: Path, overwrite: bool) -> None:
     for name in found:
         p = out / name
         shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def _check_writable(out: Path) -> None:
+    """Create ``out`` and write (then remove) an empty file in it; QbinsError naming it where the
+    system refuses (no such parent, read-only or immutable, /proc, ...)."""
+    probe = out / f".qbins-write-check-{os.getpid()}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        why = e.strerror or type(e).__name__
+        raise QbinsError(
+            f"--out {str(out)!r} cannot be written ({why}): give a directory qbins can create and write in"
+        ) from None
 
 
 def write_run(
