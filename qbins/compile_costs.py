@@ -32,7 +32,8 @@ MIN_LEARN_STEPS = 500  # a shorter run's rate is mostly start-up noise: not reco
 # bookkeeping, and numbers that change values only (learning rates, discount, noise scales, bounds)
 _NOT_COST = {
     "seed", "steps", "episodes", "warmup_steps", "eval_every", "eval_episodes", "test_episodes", "q_episodes",
-    "checkpoint_every", "keep_snapshots", "buffer_size", "compile", "threads", "actor_lr", "critic_lr", "alpha_lr",
+    "checkpoint_every", "checkpoint_minutes", "keep_snapshots", "buffer_size", "compile", "threads", "actor_lr",
+    "critic_lr", "alpha_lr",
     "gamma", "tau", "v_min", "v_max", "exploration_noise", "noise_clip", "hl_gauss_sigma", "critic_init_value",
     "init_alpha", "target_entropy", "target_entropy_scale", "support_reach",
 }  # fmt: skip

@@ -63,6 +63,11 @@ class Config:
     checkpoint_every: int = _f(
         10_000, "save everything needed to resume the run every N steps, at the next episode end (0: never)"
     )
+    checkpoint_minutes: float = _f(
+        5.0,
+        "also save it once N minutes of wall time have passed since the last save (at the next episode end), "
+        "so that a killed run of any budget loses at most about that much (0: by steps only)",
+    )
     keep_resume: bool = _f(
         True,
         "keep resume.pt when the run finishes (networks, optimisers, replay buffer, RNG streams), so that "
@@ -241,6 +246,8 @@ def _check_ranges(cfg: Config) -> None:
             raise QbinsError(f"{name}={getattr(cfg, name)} is invalid: must be >= 0")
     if cfg.checkpoint_every < 0:
         raise QbinsError(f"checkpoint_every={cfg.checkpoint_every} is invalid: must be >= 0 (0: no checkpoints)")
+    if not cfg.checkpoint_minutes >= 0:
+        raise QbinsError(f"checkpoint_minutes={cfg.checkpoint_minutes} is invalid: must be >= 0 (0: by steps only)")
     if not cfg.reward_g_max > 0:  # before the support check: support=scaled derives v_min/v_max from it
         raise QbinsError(f"reward_g_max={cfg.reward_g_max} is invalid: must be > 0")
     if cfg.num_atoms < 2:

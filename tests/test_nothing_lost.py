@@ -276,3 +276,60 @@ def test_without_keep_snapshots_no_snapshot_is_written(finished):
     assert not (finished / "snapshots").exists()
     with pytest.raises(QbinsError, match="none \\(train with keep_snapshots=true"):
         qbins.load(finished, step=200)
+
+
+def _saved_mid_run(out, at=400):
+    """A callback recording whether ``out`` held a resume.pt at the first episode end at or after ``at``."""
+    seen = []
+
+    def callback(info):
+        if info.event == "episode" and info.step >= at and not seen:
+            seen.append((out / "resume.pt").is_file())
+
+    return seen, callback
+
+
+def test_saving_by_wall_time_saves_mid_run_and_changes_nothing_in_the_run(tmp_path):
+    sets = {**BASE, "checkpoint_every": 10_000}
+    seen_a, cb_a = _saved_mid_run(tmp_path / "a")
+    qbins.train("ce", "Pendulum-v1", steps=600, out=tmp_path / "a", progress=False, checkpoint_minutes=0,
+                callbacks=[cb_a], **sets)  # fmt: skip
+    seen_b, cb_b = _saved_mid_run(tmp_path / "b")
+    qbins.train("ce", "Pendulum-v1", steps=600, out=tmp_path / "b", progress=False, checkpoint_minutes=1e-9,
+                callbacks=[cb_b], **sets)  # fmt: skip
+    assert seen_a == [False] and seen_b == [True]  # by steps alone a 600-step run saves nothing before its end
+    from tests.helpers import assert_same_run
+
+    assert_same_run(tmp_path / "a", tmp_path / "b")
+
+
+def test_a_short_run_killed_with_sigkill_resumes_from_its_wall_time_save(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from tests.helpers import assert_same_run
+
+    sets = {**BASE, "checkpoint_every": 10_000, "checkpoint_minutes": 1e-9, "eval_every": 0}
+    qbins.train("ce", "Pendulum-v1", steps=1200, out=tmp_path / "ref", progress=False, **sets)
+    out = str(tmp_path / "k")
+    code = f"import qbins; qbins.train('ce', 'Pendulum-v1', steps=1200, out={out!r}, progress=False, **{sets!r})"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "k" / "resume.pt").is_file() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (tmp_path / "k" / "summary.json").exists()  # killed before it finished
+    qbins.resume(tmp_path / "k", progress=False)
+    assert_same_run(tmp_path / "ref", tmp_path / "k")
+
+
+def test_resume_without_a_resume_point_says_how_to_start_again(tmp_path, capsys):
+    out = tmp_path / "r"
+    out.mkdir()
+    cfg = qbins.make_config("ce", "Pendulum-v1", steps=300, **BASE)
+    io.write_json(out / "config.json", cfg.to_dict())
+    assert main(["train", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "has no resume.pt" in err and "--force" in err and len(err.strip().splitlines()) == 1

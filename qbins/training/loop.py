@@ -275,7 +275,7 @@ def _save_mid_episode(members: list[Member], clock: Clock) -> None:
     than their single runs lose, and the seeds of a population must resume at one step."""
     for m in members:
         if m.out is not None:
-            m.state.last_checkpoint = m.state.step
+            m.state.last_checkpoint, m.last_save_s = m.state.step, time.monotonic()
             _guard(
                 m,
                 lambda m=m: save_resume(
@@ -315,8 +315,13 @@ def _guard(m: Member, fn) -> None:
 
 
 def _checkpoint_due(m: Member) -> bool:
+    """Every ``checkpoint_every`` steps, or once ``checkpoint_minutes`` of wall time have passed since
+    this process last saved (so a short run killed early loses minutes, not everything)."""
     every = m.cfg.checkpoint_every
-    return m.out is not None and bool(every) and m.state.step - m.state.last_checkpoint >= every
+    if m.out is None or not every:
+        return False
+    by_time = m.cfg.checkpoint_minutes > 0 and time.monotonic() - m.last_save_s >= 60.0 * m.cfg.checkpoint_minutes
+    return by_time or m.state.step - m.state.last_checkpoint >= every
 
 
 def _collect_step(m: Member, clock: Clock) -> None:
@@ -390,7 +395,7 @@ def _after_step(m: Member, clock: Clock, save: bool) -> None:
         _call_back(m, "eval", metrics)
     if m.ended:  # checkpoint before the reset (the env's RNG is then all its state)
         if save:
-            state.last_checkpoint = step
+            state.last_checkpoint, m.last_save_s = step, time.monotonic()
             save_resume(m.out, cfg, state, clock, m.agent, m.buffer, m.env, m.sampler)
         m.reset_seed, m.reset_env_rng = None, dict(m.env.unwrapped.np_random.bit_generator.state)
         m.obs, _ = m.env.reset()

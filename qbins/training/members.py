@@ -4,7 +4,8 @@ is built (fresh or from its resume point), and how an unfinished episode is save
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,7 @@ class Member:
     final: dict[str, Any] | None = None  # its checkpoint when it finished
     reset_seed: int | None = None  # the seed of its current episode's reset (the first episode's)
     reset_env_rng: dict[str, Any] | None = None  # ... or the env's RNG state just before that reset
+    last_save_s: float = field(default_factory=time.monotonic)  # when it last wrote resume.pt (this process)
     saved_episode: dict[str, Any] | None = None  # the unfinished episode of a resume.pt written on a signal
     last_eval: float | None = None  # mean return of its last periodic evaluation (for the progress line)
     callbacks: tuple = ()  # the Python API's callbacks (qbins.training.callbacks)

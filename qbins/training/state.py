@@ -130,7 +130,11 @@ def save_resume(
 
 def load_resume(cfg: Config, out: Path | None) -> dict[str, Any]:
     if out is None or not (out / RESUME_FILE).is_file():
-        raise QbinsError(f"cannot resume {str(out)!r}: it has no {RESUME_FILE} (checkpoint_every=0, or killed early)")
+        raise QbinsError(
+            f"cannot resume {str(out)!r}: it has no {RESUME_FILE} (killed before its first save, or "
+            "checkpoint_every=0): start it again over it with the command that started it plus --force "
+            "(qbins.train(..., overwrite=True))"
+        )
     saved = load_torch(out / RESUME_FILE)
     before = Config.from_dict(saved["config"])
     if before.replace(steps=cfg.steps) != cfg:  # only the step budget may change (a run extended)
