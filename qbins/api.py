@@ -91,10 +91,10 @@ class Run:
         return space.low, space.high
 
     def export(self, out: str | Path) -> Path:
-        """Write the deterministic policy as a standalone TorchScript file (``torch.jit.load`` runs it
-        without qbins or gymnasium; ONNX where ``out`` ends in ``.onnx``), the observation normaliser
-        and the action bounds inside: float32 observations (B, obs_dim) -> actions (B, act_dim) in
-        the env's bounds, as ``predict`` gives them."""
+        """Write the deterministic policy as a standalone torch.export program (``.pt2``:
+        ``torch.export.load`` runs it without qbins or gymnasium; ONNX where ``out`` ends in ``.onnx``),
+        the observation normaliser and the action bounds inside: float32 observations (B, obs_dim) ->
+        actions (B, act_dim) in the env's bounds, as ``predict`` gives them."""
         from qbins.export import export_policy
 
         return export_policy(self, out)

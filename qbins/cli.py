@@ -404,10 +404,10 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _add_export(sub) -> None:
-    e = sub.add_parser("export", help="write a run's policy as a standalone TorchScript (or ONNX) file")
+    e = sub.add_parser("export", help="write a run's policy as a standalone torch.export program (.pt2) or ONNX file")
     e.add_argument("run_dir")
     e.add_argument(
-        "--out", required=True, help="file to write: TorchScript (torch.jit.load), or ONNX for a name ending in .onnx"
+        "--out", required=True, help="file to write: a name ending in .pt2 (torch.export.load) or .onnx (onnxruntime)"
     )
     e.add_argument("--env", default=None, help="the task, for a run trained on an env factory or instance")
     e.set_defaults(func=_export)

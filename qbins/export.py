@@ -1,11 +1,18 @@
-"""A trained policy as a standalone file: TorchScript (``torch.jit.load``, no qbins and no gymnasium
-needed to run it) or ONNX, with the observation normaliser and the action bounds inside.
+"""A trained policy as a standalone file: a ``torch.export`` ExportedProgram (``.pt2``:
+``torch.export.load(path).module()``, no qbins and no gymnasium needed to run it) or ONNX (``.onnx``,
+torch's current exporter), with the observation normaliser and the action bounds inside.
+TorchScript (``torch.jit``) is not written: torch 2.13 deprecates it, warning when a file is saved
+and again when it is loaded.
 
 The exported module maps a float32 batch of raw observations (B, obs_dim) to actions (B, act_dim)
 in the env's own bounds: the deterministic policy, as ``Run.predict`` computes it."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import warnings
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
@@ -44,32 +51,66 @@ def deployed_policy(run) -> DeployedPolicy:
     else:
         mean, std = torch.zeros(agent.obs_dim), torch.ones(agent.obs_dim)
     low, high = run.action_bounds
-    return DeployedPolicy(actor, mean, std, low, high)
+    return DeployedPolicy(actor, mean, std, low, high).eval()
+
+
+FORMATS = (".pt2", ".onnx")
+
+
+@contextlib.contextmanager
+def _quiet_exporter():
+    """torch's ONNX exporter logs each torchvision op it skips and trips one FutureWarning of torch's
+    own pytree code: neither is about the policy."""
+    log = logging.getLogger("torch.onnx")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", r".*LeafSpec.*is deprecated", FutureWarning)
+            yield
+    finally:
+        log.setLevel(level)
 
 
 def export_policy(run, out: str | Path) -> Path:
-    """Write the run's policy to ``out``: TorchScript, or ONNX where ``out`` ends in ``.onnx`` (needs
-    the ``onnx`` package). Written atomically; returns the path."""
+    """Write the run's policy to ``out``: an ExportedProgram where it ends in ``.pt2``, ONNX where
+    it ends in ``.onnx`` (needs onnx and onnxscript). Both take any batch size. Written atomically;
+    returns the path."""
     out = Path(out)
+    if out.suffix not in FORMATS:
+        hint = (
+            " (TorchScript is no longer written: torch deprecates torch.jit)" if out.suffix in (".pt", ".pth") else ""
+        )
+        raise QbinsError(
+            f"--out {str(out)!r}: unknown format {out.suffix or '(none)'!r}{hint}: end it in .pt2 or .onnx"
+        )
     policy = deployed_policy(run)
-    example = torch.zeros(1, run.agent.obs_dim)
+    example = torch.zeros(2, run.agent.obs_dim)  # a batch of 2: a batch of 1 would be specialised to 1
+    batch = torch.export.Dim("batch")
     with torch.no_grad():
         if out.suffix == ".onnx":
             try:
                 import onnx  # noqa: F401
+                import onnxscript  # noqa: F401
             except ImportError:
-                raise QbinsError(f"--out {str(out)!r}: ONNX export needs the onnx package (pip install onnx)") from None
-
-            def write(tmp):
-                torch.onnx.export(
-                    policy, (example,), tmp, input_names=["obs"], output_names=["action"],
-                    dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}}, dynamo=False,
+                raise QbinsError(
+                    f'--out {str(out)!r}: ONNX export needs onnx and onnxscript (pip install -e ".[export]")'
+                ) from None
+            with _quiet_exporter():
+                program = torch.onnx.export(
+                    policy, (example,), input_names=["obs"], output_names=["action"],
+                    dynamic_shapes={"obs": {0: batch}}, dynamo=True, verbose=False,
                 )  # fmt: skip
-        else:
-            traced = torch.jit.trace(policy, example, check_trace=False)
 
             def write(tmp):
-                torch.jit.save(traced, tmp)
+                program.save(tmp)
+        else:
+            program = torch.export.export(policy, (example,), dynamic_shapes={"obs": {0: batch}})
+
+            def write(tmp):  # through a buffer: torch.export.save expects a file name ending in .pt2
+                buf = BytesIO()
+                torch.export.save(program, buf)
+                Path(tmp).write_bytes(buf.getvalue())
 
         io.write_atomic(out, write)
     return out

@@ -212,38 +212,58 @@ def test_mistyped_names_and_values_say_what_is_allowed():
         parse_value("hidden", "256x256")
 
 
-@pytest.mark.parametrize("agent, sets", [("sac_ce", dict(obs_norm=True, support="scaled")), ("td3", {})])
-def test_an_exported_policy_acts_as_predict_without_qbins(tmp_path, agent, sets):
-    """TorchScript with the normaliser and the action bounds inside: loaded with plain torch.jit.load
-    in a process that never imports qbins or gymnasium, its actions equal ``run.predict``'s."""
+# loads the file in a process where importing qbins or gymnasium fails, and no torch warning passes
+_LOADERS = {
+    "pt2": "p = torch.export.load(sys.argv[1]).module(); act = lambda o: p(torch.from_numpy(o)).detach().numpy()",
+    "onnx": "import onnxruntime as rt; s=rt.InferenceSession(sys.argv[1]); act = lambda x: s.run(None, {'obs': x})[0]",
+}
+
+
+def _act_elsewhere(policy, obs, tmp_path) -> np.ndarray:
     import subprocess
     import sys
 
-    out = tmp_path / "r"
-    run = qbins.train(agent, "MountainCarContinuous-v0", steps=300, out=out, progress=False, **{**BASE, **sets})
-    assert main(["export", str(out), "--out", str(tmp_path / "policy.pt")]) == 0
-    obs = (np.random.default_rng(0).normal(size=(64, 2)) * [0.5, 0.05] + [-0.5, 0.0]).astype(np.float32)
     np.save(tmp_path / "obs.npy", obs)
     code = (
-        "import sys, numpy as np, torch; p = torch.jit.load(sys.argv[1]); "
-        "np.save(sys.argv[3], p(torch.from_numpy(np.load(sys.argv[2]))).numpy()); "
-        "assert 'qbins' not in sys.modules and 'gymnasium' not in sys.modules"
+        "import sys, warnings; warnings.simplefilter('error', DeprecationWarning); "
+        "sys.modules['qbins'] = sys.modules['gymnasium'] = None; import numpy as np, torch; "
+        + _LOADERS[policy.suffix[1:]]
+        + "; np.save(sys.argv[3], act(np.load(sys.argv[2])))"
     )
-    args = [sys.executable, "-c", code, str(tmp_path / "policy.pt"), str(tmp_path / "obs.npy"), str(tmp_path / "a.npy")]
+    args = [sys.executable, "-c", code, str(policy), str(tmp_path / "obs.npy"), str(tmp_path / "a.npy")]
     subprocess.run(args, check=True, cwd=tmp_path)
-    assert np.array_equal(np.load(tmp_path / "a.npy"), run.predict(obs))
-    low, high = np.load(tmp_path / "a.npy").min(), np.load(tmp_path / "a.npy").max()
-    assert -1.0 <= low and high <= 1.0  # MountainCar's bounds
+    return np.load(tmp_path / "a.npy")
 
 
-def test_an_onnx_policy_acts_as_predict(tmp_path):
-    ort = pytest.importorskip("onnxruntime")
-    pytest.importorskip("onnx")
+@pytest.mark.parametrize("agent, sets", [("sac_ce", dict(obs_norm=True, support="scaled")), ("td3", {})])
+def test_an_exported_policy_acts_as_predict_without_qbins(tmp_path, agent, sets, capsys):
+    """A torch.export program with the normaliser and the action bounds inside: loaded with plain
+    torch.export.load in a process that cannot import qbins or gymnasium, its actions on any batch
+    size equal ``run.predict``'s; written without a warning."""
+    import warnings
+
+    out = tmp_path / "r"
+    run = qbins.train(agent, "MountainCarContinuous-v0", steps=300, out=out, progress=False, **{**BASE, **sets})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["export", str(out), "--out", str(tmp_path / "policy.pt2")]) == 0
+    obs = (np.random.default_rng(0).normal(size=(64, 2)) * [0.5, 0.05] + [-0.5, 0.0]).astype(np.float32)
+    for batch in (obs, obs[:1]):
+        got = _act_elsewhere(tmp_path / "policy.pt2", batch, tmp_path)
+        assert np.array_equal(got, run.predict(batch))
+    assert -1.0 <= got.min() and got.max() <= 1.0  # MountainCar's bounds
+    assert main(["export", str(out), "--out", str(tmp_path / "policy.pt")]) == 2
+    assert "TorchScript is no longer written" in capsys.readouterr().err
+
+
+def test_an_onnx_policy_acts_as_predict_without_qbins(tmp_path):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
     run = qbins.train("sac_ce", "Pendulum-v1", steps=300, progress=False, **{**BASE, "obs_norm": True})
     path = run.export(tmp_path / "policy.onnx")
     obs = np.random.default_rng(1).normal(size=(32, 3)).astype(np.float32)
-    got = ort.InferenceSession(str(path)).run(None, {"obs": obs})[0]
-    assert np.allclose(got, run.predict(obs), atol=1e-5)
+    for batch in (obs, obs[:1]):
+        assert np.allclose(_act_elsewhere(path, batch, tmp_path), run.predict(batch), atol=1e-5)
 
 
 def test_snapshots_keep_the_policy_of_each_evaluation(tmp_path, capsys):
