@@ -183,3 +183,18 @@ def test_a_run_with_n_step_trains_and_records_it(tmp_path):
     run = qbins.train("sac", "Pendulum-v1", steps=600, out=tmp_path / "r", progress=False, **sets)
     assert run.config.n_step == 3 and qbins.load(tmp_path / "r").config.n_step == 3
     assert math.isfinite(run.summary["eval_return_mean"])
+
+
+@pytest.mark.slow  # two compilations (about a minute)
+@pytest.mark.parametrize("name", ["sac", "sac_ce"])
+def test_compiled_and_eager_n_step_updates_agree(name):
+    """torch.compile'd n-step updates (4, on batches with intermediate states) give the eager
+    update's parameters to compiled-kernel rounding, as the 1-step updates do (1e-5)."""
+    from tests.test_compiled import assert_same, pair
+
+    eager, fn = pair(name, compile=True, n_step=3)
+    torch.manual_seed(123)
+    m_eager = [eager.update(_n_step_batch(seed=i)) for i in range(4)]
+    torch.manual_seed(123)
+    m_fn = [fn.update(_n_step_batch(seed=i)) for i in range(4)]
+    assert_same(eager, fn, m_eager, m_fn, atol=1e-5)
