@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import difflib
 import functools
 import importlib
+import os
 import sys
 import warnings
 
@@ -25,11 +27,68 @@ def canonical_env_id(env_id: str) -> str:
     return env_id
 
 
+DMC_PREFIX = "dm_control/"  # DeepMind Control tasks as shimmy registers them: dm_control/DOMAIN-TASK-v0
+
+
+def is_dmc(env_id: str) -> bool:
+    """Whether ``env_id`` names a DeepMind Control task (the ``[dmc]`` extra: dm_control and shimmy)."""
+    return isinstance(env_id, str) and env_id.startswith(DMC_PREFIX)
+
+
+def _register_dmc(env_id: str) -> None:
+    """Import shimmy, which registers every DeepMind Control task; headless (``MUJOCO_GL=disable``
+    unless set: qbins never renders); an unknown id is refused naming the nearest ones."""
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    try:
+        import dm_control.mujoco  # noqa: F401 (sets its own MuJoCo warning handler, replaced below)
+        import shimmy  # noqa: F401
+    except ImportError:
+        raise QbinsError(
+            f'cannot make env {env_id!r}: DeepMind Control tasks need dm_control and shimmy: pip install -e ".[dmc]"'
+        ) from None
+    if env_id not in gym.registry:
+        known = [k for k in gym.registry if k.startswith(DMC_PREFIX) and "compatibility" not in k]
+        near = difflib.get_close_matches(env_id, known, n=3, cutoff=0.5)
+        hint = f"did you mean {', '.join(near)}?" if near else f"e.g. {DMC_PREFIX}cheetah-run-v0"
+        raise QbinsError(f"unknown DeepMind Control id {env_id!r}: {hint} (ids as shimmy registers them)")
+
+
+def task_name(env_id: str) -> str:
+    """The task an id names, as analyses group runs: "Hopper" for Hopper-v4, "cheetah-run" for
+    dm_control/cheetah-run-v0."""
+    if is_dmc(env_id):
+        return env_id[len(DMC_PREFIX) :].rsplit("-v", 1)[0]
+    return env_id.split("-")[0]
+
+
+class FlattenDictObservation(gym.ObservationWrapper):
+    """A Dict observation as one float32 vector: its entries in sorted key order, each flattened in
+    C order (DeepMind Control's cheetah: position (8), then velocity (9))."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        spaces = env.observation_space.spaces
+        bad = [k for k, v in spaces.items() if not isinstance(v, gym.spaces.Box)]
+        if bad:
+            raise QbinsError(
+                f"env {env.spec.id if env.spec else env!r}: observation entries {bad} are not Box "
+                "(qbins flattens Box entries only)"
+            )
+        self.keys = tuple(sorted(spaces))
+        size = sum(int(np.prod(spaces[k].shape)) for k in self.keys)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def observation(self, obs):
+        return np.concatenate([np.asarray(obs[k], dtype=np.float32).ravel() for k in self.keys])
+
+
 def check_env_id(env_id: str) -> None:
     """Raise QbinsError unless ``gym.make`` can find ``env_id``: a registered id, or
     ``module:EnvId`` where importing ``module`` registers ``EnvId`` (as ``gym.make`` accepts)."""
     if not isinstance(env_id, str) or not env_id:
         raise QbinsError(f"env id {env_id!r} is invalid: expected a Gymnasium id such as {PAPER_TASKS[0]}")
+    if is_dmc(env_id):
+        _register_dmc(env_id)
     if env_id in gym.registry:
         return
     module, _, name = env_id.rpartition(":")
@@ -84,7 +143,7 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     check_env_id(env_id)
     try:
         with warnings.catch_warnings():
-            if is_mujoco(env_id):
+            if is_mujoco(env_id) or is_dmc(env_id):
                 _quiet_mujoco()
                 # the v4 tasks are chosen on purpose (the published curves use them): not worth a warning per env
                 warnings.filterwarnings("ignore", r".*The environment \S+-v4 is out of date", DeprecationWarning)
@@ -101,7 +160,11 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
         env.close()
         raise QbinsError(f"env {env_id!r} has an unbounded action space {space}: qbins needs finite bounds")
-    ones = np.ones(space.shape, dtype=np.float32)
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = FlattenDictObservation(env)
+    # DeepMind Control's actions are float64: bounds of its own dtype (float32 ones make Gymnasium warn of
+    # an overflow while casting); every other task keeps the float32 bounds its runs were made with
+    ones = np.ones(space.shape, dtype=space.dtype if is_dmc(env_id) else np.float32)
     env = gym.wrappers.RescaleAction(env, -ones, ones)
     if seed is not None:
         env.action_space.seed(seed)
@@ -120,8 +183,21 @@ def dims(env: gym.Env) -> tuple[int, int]:
     return int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
 
 
+@functools.cache
+def _dmc_step_limit(env_id: str) -> int | None:
+    """A DeepMind Control task's own time limit in steps (its time limit over its control step: 1,000
+    for the suite's tasks), which shimmy enforces by truncating, not by a TimeLimit wrapper."""
+    env = make_env(env_id)
+    limit = getattr(getattr(env.unwrapped, "_env", None), "_step_limit", None)
+    env.close()
+    return int(limit) if limit is not None and np.isfinite(limit) else None
+
+
 def time_limit(env_id: str) -> int | None:
-    """The time limit (``max_episode_steps``) ``gym.make(env_id)`` wraps the task in, or None."""
+    """The time limit (``max_episode_steps``) ``gym.make(env_id)`` wraps the task in, or None (a
+    DeepMind Control task: its own step limit)."""
     check_env_id(env_id)
+    if is_dmc(env_id):
+        return _dmc_step_limit(env_id)
     spec = gym.spec(env_id.rpartition(":")[2] if env_id not in gym.registry else env_id)
     return spec.max_episode_steps

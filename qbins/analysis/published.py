@@ -41,6 +41,7 @@ from qbins.analysis.recipe import (  # noqa: F401 (the recipe screening's rule: 
     verdict_lines,
 )
 from qbins.analysis.render import ci_text, figure_link  # noqa: F401 (figure_link: also read from here)
+from qbins.envs import task_name
 from qbins.errors import QbinsError
 
 PROVENANCE_FIELDS = ("source", "algorithm", "repository", "path", "commit", "seeds", "protocol")
@@ -105,7 +106,7 @@ def _ours(study_dir: Path, step: int | None = None) -> tuple[pd.DataFrame, list[
     runs = study.runs
     out = pd.DataFrame(
         {
-            "task": runs.env.str.split("-").str[0],
+            "task": runs.env.map(task_name),
             "env": runs.env,
             "label": runs.label,
             "seed": runs.seed,

@@ -28,6 +28,7 @@ import pandas as pd
 
 from qbins.analysis import stats
 from qbins.analysis.plan import Comparison, Plan, load_plan
+from qbins.envs import task_name
 from qbins.errors import QbinsError
 
 REPS = 2000
@@ -60,7 +61,7 @@ def load_returns(plan: Plan) -> tuple[pd.DataFrame, list[str]]:
                     continue
             rows.append(
                 {
-                    "task": r.env.split("-")[0],
+                    "task": task_name(r.env),
                     "env": r.env,
                     "label": r.label,
                     "seed": int(r.seed),

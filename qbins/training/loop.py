@@ -37,7 +37,7 @@ from qbins.training.members import Member, episode_state, make_member, own_rng
 from qbins.training.recording import Progress, compile_time, import_wandb, sample_load, summarise
 from qbins.training.rundir import checkpoint, load_into, write_run, write_snapshot
 from qbins.training.signals import Interrupted, Signals
-from qbins.training.state import Clock, load_resume, save_resume
+from qbins.training.state import Clock, generator_state, load_resume, save_resume
 
 
 def train(
@@ -397,7 +397,7 @@ def _after_step(m: Member, clock: Clock, save: bool) -> None:
         if save:
             state.last_checkpoint, m.last_save_s = step, time.monotonic()
             save_resume(m.out, cfg, state, clock, m.agent, m.buffer, m.env, m.sampler)
-        m.reset_seed, m.reset_env_rng = None, dict(m.env.unwrapped.np_random.bit_generator.state)
+        m.reset_seed, m.reset_env_rng = None, generator_state(m.env.unwrapped.np_random)
         m.obs, _ = m.env.reset()
         check_finite_step(step, state.episode + 1, m.obs, 0.0)
         m.agent.reset_noise()

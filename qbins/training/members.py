@@ -21,7 +21,14 @@ from qbins.errors import QbinsError
 from qbins.training.episodes import Episode, check_can_update, step_bound
 from qbins.training.recording import Recorder, tb_writer, wandb_run
 from qbins.training.rundir import RESUME_FILE, load_into, prepare_run_dir
-from qbins.training.state import LoopState, get_torch_rng, seed_everything, set_rng_state, set_torch_rng
+from qbins.training.state import (
+    LoopState,
+    get_torch_rng,
+    seed_everything,
+    set_generator_state,
+    set_rng_state,
+    set_torch_rng,
+)
 
 
 @dataclass(eq=False)  # members are compared by identity (``m in ready``), never field by field
@@ -149,7 +156,7 @@ def replay_episode(m: Member, saved: dict[str, Any]) -> None:
     if saved["reset_seed"] is not None:
         obs, _ = env.reset(seed=int(saved["reset_seed"]))
     else:
-        env.unwrapped.np_random.bit_generator.state = saved["reset_env_rng"]
+        set_generator_state(env.unwrapped.np_random, saved["reset_env_rng"])
         obs, _ = env.reset()
     for i in range(n):
         obs, *_ = env.step(buf.act[(buf.ptr - n + i) % buf.capacity].cpu().numpy())

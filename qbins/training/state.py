@@ -61,6 +61,24 @@ class Clock:
         return self.state.loop_s_before + time.perf_counter() - self.t0 - self.eval_s - self.compile_s()
 
 
+def generator_state(rng) -> Any:
+    """A NumPy RNG's state as a checkpoint holds it: a Generator's bit-generator dict, or (DeepMind
+    Control's tasks draw from a legacy RandomState) its MT19937 state with the key array as a tensor."""
+    if isinstance(rng, np.random.RandomState):
+        name, keys, *rest = rng.get_state()
+        return {"random_state": [name, torch.as_tensor(keys.astype(np.int64)), *rest]}
+    return rng.bit_generator.state
+
+
+def set_generator_state(rng, state: Any) -> None:
+    """Restore ``generator_state``'s ``state`` into ``rng`` in place (objects that hold it keep it)."""
+    if isinstance(rng, np.random.RandomState):
+        name, keys, *rest = state["random_state"]
+        rng.set_state((name, np.asarray(keys).astype(np.uint32), *rest))
+    else:
+        rng.bit_generator.state = state
+
+
 def rng_state(env, sampler: torch.Generator) -> dict[str, Any]:
     np_state = np.random.get_state()
     cuda = torch.cuda.is_available() and torch.cuda.is_initialized()
@@ -69,7 +87,7 @@ def rng_state(env, sampler: torch.Generator) -> dict[str, Any]:
         "torch": torch.get_rng_state(),
         "numpy": [np_state[0], torch.as_tensor(np_state[1].astype(np.int64)), *np_state[2:]],
         "sampler": sampler.get_state(),
-        "env": env.unwrapped.np_random.bit_generator.state,
+        "env": generator_state(env.unwrapped.np_random),
         "action_space": env.action_space.np_random.bit_generator.state,
     }
 
@@ -81,7 +99,7 @@ def set_rng_state(rng: dict[str, Any], env, sampler: torch.Generator) -> None:
     name, keys, *rest = rng["numpy"]
     np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
     sampler.set_state(rng["sampler"])
-    env.unwrapped.np_random.bit_generator.state = rng["env"]
+    set_generator_state(env.unwrapped.np_random, rng["env"])
     env.action_space.np_random.bit_generator.state = rng["action_space"]
 
 
