@@ -71,16 +71,20 @@ def test_agents_train_evaluate_and_load_on_dmc_tasks(tmp_path, agent, env):
     assert run.evaluate(episodes=1).shape == (1,)
 
 
-def test_a_study_runs_a_dmc_task(tmp_path):
+def test_a_study_runs_a_dmc_task_and_compares_it_with_the_published_curves(tmp_path):
     from qbins.study import expand, run_study
 
     sets = {k: v for k, v in TINY.items() if k != "progress"}
     specs = expand(envs=["dm_control/cheetah-run-v0"], agents=["sac"], seeds=[1], sets=sets)
     result = run_study(specs, tmp_path / "s", workers=1, progress=False)
-    assert (
-        not result.failed
-        and (tmp_path / "s" / "dm_control" / "cheetah-run-v0" / "sac" / "seed_1" / "summary.json").is_file()
-    )
+    assert not result.failed
+    assert (tmp_path / "s" / "dm_control" / "cheetah-run-v0" / "sac" / "seed_1" / "summary.json").is_file()
+    # qbins compare places the published DeepMind Control curves beside it (no MuJoCo aggregates)
+    from qbins.analysis.published import mujoco_report
+
+    text = mujoco_report(tmp_path / "s", step=120)
+    assert "| cheetah-run | qbins sac |" in text and "| cheetah-run | TD-MPC2 (TD-MPC2) |" in text
+    assert "SimbaV2 (UTD 1) (SimbaV2)" in text and "Not aggregated" in text
 
 
 def test_an_interrupted_dmc_run_resumes_bit_for_bit(tmp_path):

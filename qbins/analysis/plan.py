@@ -78,6 +78,7 @@ class Plan:
     conclusions: tuple[Conclusion, ...]
     tables: tuple[Table, ...]
     beside: tuple[str, ...]  # published algorithms shown beside each task (never deciding)
+    references: tuple[str, ...] = ("mujoco-published",)  # the qbins/references curve sets they come from
 
     def label(self, name: str) -> str:
         return self.labels.get(name, name)
@@ -160,6 +161,7 @@ def load_plan(path: str | Path) -> Plan:
         "conclusion",
         "table",
         "beside",
+        "references",
     }
     unknown = sorted(set(raw) - known)
     if unknown:
@@ -205,6 +207,7 @@ def load_plan(path: str | Path) -> Plan:
         conclusions=conclusions,
         tables=tables,
         beside=tuple(str(b) for b in _get(raw, "beside", list, where, [])),
+        references=tuple(str(r) for r in _get(raw, "references", list, where, ["mujoco-published"])),
     )
 
 

@@ -41,7 +41,7 @@ from qbins.analysis.recipe import (  # noqa: F401 (the recipe screening's rule: 
     verdict_lines,
 )
 from qbins.analysis.render import ci_text, figure_link  # noqa: F401 (figure_link: also read from here)
-from qbins.envs import task_name
+from qbins.envs import is_dmc, task_name
 from qbins.errors import QbinsError
 
 PROVENANCE_FIELDS = ("source", "algorithm", "repository", "path", "commit", "seeds", "protocol")
@@ -151,6 +151,9 @@ def _aggregate_lines(
     ``published`` curves, the recipe and the chosen combination beside the best UTD-1 agents
     where the study holds them, and the performance profile figure."""
     random = meta["random"]["scores"]
+    ours = ours[ours.task.isin(random)]  # tasks without a random score (DeepMind Control's) are not aggregated
+    if ours.empty:
+        return ["Not aggregated: no task of the study has a random-play score to normalise by (MuJoCo's have)."]
     scores = normalise(ours, random, reference)
     # the tasks nobody tuned on are read by their own rule (untuned_lines), not aggregated with the
     # tasks the recipe was chosen on (unless the study has no other task)
@@ -282,6 +285,9 @@ def mujoco_report(
             f"no run of {str(study_dir)!r} reached step {step:,}: pass a --step its runs reached "
             f"(left out: {'; '.join(left_out[:3])}{' ...' if len(left_out) > 3 else ''})"
         )
+    if (Path(folder) / "dmc-published.csv").is_file() and ours.env.map(is_dmc).any():  # beside only
+        dmc, dmc_prov = load_published(folder, "dmc-published")
+        published, prov = pd.concat([published, dmc], ignore_index=True), prov + dmc_prov
     table = side_by_side(ours, published[published.task.isin(ours.task)], step)
     reference = published_sac(published, 1_000_000).to_dict()
     sources = [f"- {p['algorithm']} ({p['source']}): {p['repository']} `{p['path']}` at {p['commit'][:12]}, "

@@ -310,7 +310,7 @@ def _beside(plan: Plan, tasks: list[str]) -> dict[str, list[list]]:
     from qbins.analysis.aggregate import at_step
     from qbins.analysis.published import load_published
 
-    published, _ = load_published()
+    published = pd.concat([load_published(name=name)[0] for name in plan.references], ignore_index=True)
     near = at_step(published[published.algorithm.isin(plan.beside)], plan.step)
     out: dict[str, list[list]] = {}
     for task in tasks:
