@@ -200,12 +200,13 @@ def _docs(args: argparse.Namespace) -> int:
 def _plan_check(specs, out: str, outside: bool) -> None:
     """A study directory with a plan refuses runs on seeds none of its roles declares for that task."""
     from qbins.analysis.plan import PLAN_FILE, load_plan
+    from qbins.envs import task_name
 
     if outside or not (Path(out) / PLAN_FILE).is_file():
         return
     plan = load_plan(Path(out) / PLAN_FILE)
     for s in specs:
-        task = s.env.split("-")[0]
+        task = task_name(s.env)
         if s.seed not in plan.declared(task):
             declared = sorted(plan.declared(task))
             raise QbinsError(

@@ -58,15 +58,15 @@ def simbav2(repo: Path, commit: str, tasks: dict[str, str]) -> tuple[pd.DataFram
         ("results/scaling/utd/simbaV2_utd1.csv", "SimbaV2 (UTD 1)"),
         ("results/baseline/simbaV2_utd2.csv", "SimbaV2 (UTD 2)"),
         ("results/baseline/mrq.csv", "MR.Q"),
-        ("results/baseline/tdmpc2.csv", "TD-MPC2"),
-    )
+    )  # its results/baseline/tdmpc2.csv is TD-MPC2's own results again: those are read from TD-MPC2's repository
     frames, prov = [], []
     for path, algorithm in files:
         d = pd.read_csv(io.BytesIO(_git(repo, "show", f"{commit}:{path}")))
         d = d.assign(task=d.env_name.map(lambda n: canonical(str(n), tasks)))
         d = d[(d.metric == "avg_return") & d.task.notna() & (d.env_step <= MAX_STEP)]
         frames.append(_rows("SimbaV2", algorithm, d.task, d.seed, d.env_step, d.value))
-        prov.append(_prov("SimbaV2", algorithm, "https://github.com/dojeon-ai/SimbaV2", path, commit, d, SIMBAV2_PROTOCOL))
+        url = "https://github.com/dojeon-ai/SimbaV2"
+        prov.append(_prov("SimbaV2", algorithm, url, path, commit, d, SIMBAV2_PROTOCOL))
     return pd.concat(frames), prov
 
 

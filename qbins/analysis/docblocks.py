@@ -18,8 +18,9 @@ from pathlib import Path
 from qbins.analysis.verdict import _p_text, _seeds_text, part_markdown, verdict, verdict_markdown
 from qbins.errors import QbinsError
 
-BLOCK = re.compile(r"(<!-- qbins:verdict (?P<args>[^>]*?) -->\n)(?P<body>.*?)(<!-- /qbins:verdict -->)", re.S)
-OPEN = re.compile(r"<!-- qbins:verdict ")
+# a marker quoted in inline code (`<!-- qbins:verdict DIR -->`) is text, not a block
+BLOCK = re.compile(r"((?<!`)<!-- qbins:verdict (?P<args>[^>]*?) -->\n)(?P<body>.*?)(<!-- /qbins:verdict -->)", re.S)
+OPEN = re.compile(r"(?<!`)<!-- qbins:verdict ")
 
 
 def brief_line(r: dict) -> str:
@@ -98,4 +99,4 @@ def update(pages: list[Path], write: bool) -> list[str]:
 def default_pages(root: Path) -> list[Path]:
     """README.md and every Markdown page under docs/ that holds a block."""
     pages = [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
-    return [p for p in pages if p.is_file() and "<!-- qbins:verdict " in p.read_text()]
+    return [p for p in pages if p.is_file() and OPEN.search(p.read_text())]

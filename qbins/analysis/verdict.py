@@ -42,10 +42,11 @@ def load_returns(plan: Plan) -> tuple[pd.DataFrame, list[str]]:
     named. A label in two studies raises QbinsError."""
     frames, left = [], []
     for study in plan.studies:
-        try:
-            table = pd.read_csv(study / "results.csv", float_precision="round_trip")
-        except OSError:
-            raise QbinsError(f"{str(study)!r} is not a study directory: no results.csv") from None
+        if not study.is_dir():
+            raise QbinsError(f"{str(study)!r}, a study of the plan {plan.path}, does not exist")
+        if not (study / "results.csv").is_file():  # a study whose runs have not started: every reading "not yet"
+            continue
+        table = pd.read_csv(study / "results.csv", float_precision="round_trip")
         ok = table[table.status == "ok"]
         rows = []
         for r in ok.itertuples():
@@ -71,7 +72,8 @@ def load_returns(plan: Plan) -> tuple[pd.DataFrame, list[str]]:
                 }
             )
         frames.append(pd.DataFrame(rows, columns=["task", "env", "label", "seed", "value", "study", "versions"]))
-    out = pd.concat(frames, ignore_index=True)
+    columns = ["task", "env", "label", "seed", "value", "study", "versions"]
+    out = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=columns)
     twice = out.groupby("label").study.nunique()
     if (twice > 1).any():
         raise QbinsError(f"labels {sorted(twice[twice > 1].index)} are in two studies of the plan; each must be in one")
@@ -304,8 +306,9 @@ def verdict(path: str | Path) -> dict[str, Any]:
 
 
 def _beside(plan: Plan, tasks: list[str]) -> dict[str, list[list]]:
-    """Per task, the published algorithms the plan places beside (mean at ``plan.step``, seeds)."""
-    if not plan.beside:
+    """Per task, the published algorithms the plan places beside (mean over seeds at their evaluation
+    nearest ``plan.step``, seeds): "ALG (SOURCE)" where two sources give one algorithm's curves."""
+    if not plan.beside or plan.step is None:
         return {}
     from qbins.analysis.aggregate import at_step
     from qbins.analysis.published import load_published
@@ -315,11 +318,11 @@ def _beside(plan: Plan, tasks: list[str]) -> dict[str, list[list]]:
     out: dict[str, list[list]] = {}
     for task in tasks:
         g = near[near.task == task]
-        out[task] = [
-            [alg, float(g[g.algorithm == alg].value.mean()), int(g[g.algorithm == alg].seed.nunique())]
-            for alg in plan.beside
-            if (g.algorithm == alg).any()
-        ]
+        out[task] = []
+        for alg in plan.beside:
+            for source, h in g[g.algorithm == alg].groupby("source", sort=True):
+                name = alg if g[g.algorithm == alg].source.nunique() == 1 else f"{alg} ({source})"
+                out[task].append([name, float(h.value.mean()), int(h.seed.nunique())])
     return out
 
 
