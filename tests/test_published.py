@@ -215,10 +215,13 @@ def test_a_task_no_agent_separates_from_random_play_is_left_out_of_the_aggregate
 
 
 def _study_from_committed(
-    tmp_path, runs: dict[str, list[int]], only: dict[str, str] | None = None, source: str = "mujoco-100k"
+    tmp_path,
+    runs: dict[str, list[int]],
+    only: dict[str, str | tuple[str, ...]] | None = None,
+    source: str = "mujoco-100k",
 ):
     """A study directory holding the committed MuJoCo runs of ``{label: seeds}`` (every task, or for a
-    label in ``only`` the one env it names) of the committed study ``source``."""
+    label in ``only`` the env or envs it names) of the committed study ``source``."""
     import shutil
 
     src = Path(__file__).resolve().parents[1] / "docs" / "studies" / source
@@ -227,7 +230,8 @@ def _study_from_committed(
     table = pd.read_csv(src / "results.csv")
     wanted = np.zeros(len(table), bool)
     for label, seeds in runs.items():
-        on = (table.env == only[label]).to_numpy() if label in (only or {}) else True
+        envs = (only or {}).get(label)
+        on = table.env.isin([envs] if isinstance(envs, str) else envs).to_numpy() if envs is not None else True
         wanted |= (table.label == label).to_numpy() & table.seed.isin(seeds).to_numpy() & on
     keep = table[(table.status == "ok").to_numpy() & wanted]
     keep.to_csv(study / "results.csv", index=False)
@@ -313,7 +317,10 @@ def test_the_untuned_tasks_stay_out_of_the_aggregate_unless_the_study_has_nothin
 
     C, M = "sac_ce_scaled_obs_gamma", "sac_ln_scaled_obs_gamma"
     (tmp_path / "a").mkdir()
-    study, keep = _study_from_committed(tmp_path / "a", {C: [1, 2, 3], M: [1, 2, 3]}, source="mujoco-recipe")
+    four = ("Ant-v4", "HalfCheetah-v4", "Hopper-v4", "Walker2d-v4")  # the tasks these seeds first ran on
+    study, keep = _study_from_committed(
+        tmp_path / "a", {C: [1, 2, 3], M: [1, 2, 3]}, {C: four, M: four}, source="mujoco-recipe"
+    )
     assert sorted(set(keep.env)) == ["Ant-v4", "HalfCheetah-v4", "Hopper-v4", "Walker2d-v4"]
     aggregates = mujoco_report(study).split("### Aggregates")[1].split("### Selection")[0]
     assert "Tasks: HalfCheetah, Hopper, Walker2d; 3 seeds per task." in aggregates

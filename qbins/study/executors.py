@@ -208,26 +208,85 @@ def local(todo: list[list[RunSpec]], out: Path, workers: int):
                 proc.join()
 
 
+RAY_TOKEN_FILE = ".qbins-ray-token"  # the driver's proof that a node sees its study directory
+RAY_SHARED_ENV = "QBINS_RAY_SHARED"  # "0" on a node: treat the study directory as not shared
+RETURNED_FILES = ("config.json", "metrics.csv", "checkpoint.pt", "error.json", POPULATION_FILE, "summary.json")
+
+
+def _sees_study_dir(out: str, token: str) -> bool:
+    """Whether this node writes into the driver's study directory itself (a shared disk): it holds the
+    token the driver wrote for this invocation, and the node is not told otherwise."""
+    if os.environ.get(RAY_SHARED_ENV, "") == "0":
+        return False
+    try:
+        return (Path(out) / RAY_TOKEN_FILE).read_text() == token
+    except OSError:
+        return False
+
+
+def ray_population(specs: list[RunSpec], out: str, token: str) -> tuple[list[dict[str, Any]], dict | None]:
+    """A Ray task: the population's results, and its runs' files where this node does not see the
+    driver's study directory (trained in a node-local folder, then returned: config, metrics,
+    checkpoint, summary or error; resume.pt and TensorBoard files stay behind)."""
+    if _sees_study_dir(out, token):
+        return run_population(specs, out), None
+    import tempfile
+
+    local = Path(tempfile.mkdtemp(prefix="qbins-ray-"))
+    try:
+        results = run_population(specs, str(local))
+        files = {}
+        for spec in specs:
+            run = spec.path(local)
+            for name in RETURNED_FILES:
+                if (run / name).is_file():
+                    files[str((run / name).relative_to(local))] = (run / name).read_bytes()
+        return results, files
+    finally:
+        shutil.rmtree(local, ignore_errors=True)
+
+
+def _write_returned(out: Path, files: dict[str, bytes]) -> None:
+    """A remote node's run files into the study directory, each atomically, summary.json last (its
+    presence is what marks a run finished)."""
+    for rel in sorted(files, key=lambda r: r.endswith("summary.json")):
+        io.write_atomic(out / rel, lambda tmp, data=files[rel]: Path(tmp).write_bytes(data))
+
+
 def ray_executor(todo: list[list[RunSpec]], out: Path, workers: int, address: str | None):
-    """One Ray task per population (one run, by default), on the cluster at ``address`` or a local Ray instance."""
+    """One Ray task per population (one run, by default), on the cluster at ``address`` or a local Ray
+    instance. A node that does not see the study directory (no shared disk) trains in a folder of its
+    own and returns the run's files, which the driver writes into the study directory; a node that
+    dies mid-run has its task retried elsewhere by Ray, from the start."""
     try:
         import ray
     except ImportError:
         raise QbinsError("--executor ray needs Ray: pip install 'qbins[ray]'") from None
+    import secrets
+
+    token = secrets.token_hex(16)
+    io.write_text(out / RAY_TOKEN_FILE, token)
     started = not ray.is_initialized()
     if started:
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, log_to_driver=False)
     try:
-        task = ray.remote(num_cpus=1)(run_population)
-        pending = {task.remote(specs, str(out)): specs for specs in todo}
+        task = ray.remote(num_cpus=1, max_retries=3)(ray_population)
+        pending = {task.remote(specs, str(out), token): specs for specs in todo}
         yield None, None, [s for g in pending.values() for s in g]
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             specs = pending.pop(ready[0])
-            results = ray.get(ready[0])
+            try:
+                results, files = ray.get(ready[0])
+            except Exception as e:  # the task failed past its retries (e.g. every node it ran on died)
+                err = _error(e)
+                results, files = [_record_failure(s.path(out), err) for s in specs], None
+            if files:
+                _write_returned(out, files)
             for i, (spec, result) in enumerate(zip(specs, results)):
                 last = i == len(specs) - 1
                 yield spec, result, [s for g in pending.values() for s in g] + ([] if last else specs[i + 1 :])
     finally:
+        (out / RAY_TOKEN_FILE).unlink(missing_ok=True)
         if started:
             ray.shutdown()
