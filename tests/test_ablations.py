@@ -163,124 +163,39 @@ def test_the_recipe_agent_is_sac_ce_with_the_recipe(env):
     assert resolve("sac_ce", env).replace(agent="sac_ce_recipe") != named  # sac_ce keeps its own meaning
 
 
-def test_the_reading_rule_by_hand():
-    from qbins.analysis.recipe import read_ablation, standing
+def test_the_recipe_plan_reads_the_ablations_as_their_rule_was_written():
+    """The study's plan (docs/studies/mujoco-recipe/plan.toml) is the ablations' rule: from the pooled
+    outcomes of P(C > M), P(C > N), P(N > M), P(S > M) and P(C > S), the conclusions that hold are
+    those the rule written before the runs gives, case by case."""
+    from pathlib import Path
+
+    from qbins.analysis.plan import load_plan
+    from qbins.analysis.recipe import standing
+    from qbins.analysis.verdict import conclusion_holds
 
     assert (standing(0.55, 0.9), standing(0.1, 0.45), standing(0.4, 0.6)) == ("above", "below", "level")
-    up, level, down = (0.8, 0.6, 0.95), (0.5, 0.3, 0.7), (0.2, 0.05, 0.4)
-    base = {"C>M": up, "C>N": level, "N>M": level, "S>M": level, "C>S": up}
-    assert read_ablation({**base, "C>M": level}).startswith("no gap on fresh seeds")
-    assert read_ablation(base) == "inconclusive"
-    assert read_ablation({**base, "C>N": up}) == "the loss helps"
-    assert read_ablation({**base, "N>M": up}) == "the network and its start help, not the loss"
-    assert read_ablation({**base, "N>M": up, "C>N": down}) == "inconclusive"  # N ahead of C: not this reading
-    assert read_ablation({**base, "C>N": up, "N>M": up}).startswith("the loss and the network")
-    assert read_ablation({**base, "S>M": up}) == "the start helps"
-    assert read_ablation({**base, "S>M": up, "C>S": level}) == "the start explains the gap"
-    assert read_ablation({**base, "C>N": up, "S>M": up}) == "the loss helps; the start helps"
-
-
-def _runs(values: dict[str, float], seeds, tasks=("Hopper", "Walker2d")):
-    import pandas as pd
-
-    rows = [
-        dict(task=t, label=lab, seed=s, value=v + 0.01 * s + (0.001 if t == "Hopper" else 0.0))
-        for lab, v in values.items()
-        for t in tasks
-        for s in seeds
+    plan = load_plan(Path(__file__).resolve().parents[1] / "docs" / "studies" / "mujoco-recipe")
+    rule = [
+        c
+        for c in plan.conclusions
+        if c.id in {"loss-helps", "loss-and-network", "network-not-loss", "start-helps", "start-explains"}
     ]
-    return pd.DataFrame(rows)
+    assert len(rule) == 5
 
+    def holding(**pooled):
+        base = {"gap": "above", "loss": "level", "network": "level", "start": "level", "start-gap": "above"}
+        got = {**base, **{k.replace("_", "-"): v for k, v in pooled.items()}}
+        return {c.id for c in rule if conclusion_holds(c, lambda cid, part: got[cid])}
 
-def test_ablation_lines_read_seeds_4_to_8_only_and_wait_for_every_run():
-    from qbins.analysis.recipe import ABLATION_LABELS as L
-    from qbins.analysis.recipe import ablation_lines
-
-    # the loss helps on seeds 4-8 (C far above N = M = S); seeds 1-3 say the opposite and must not count
-    fresh = _runs({L["C"]: 1.0, L["M"]: 0.2, L["N"]: 0.2, L["S"]: 0.2}, range(4, 9))
-    screened = _runs({L["C"]: 0.0, L["M"]: 1.0, L["N"]: 1.0, L["S"]: 1.0}, range(1, 4))
-    import pandas as pd
-
-    scores = pd.concat([fresh, screened], ignore_index=True)
-    text = "\n".join(ablation_lines(scores, scores))
-    assert "**Reading (the rule): the loss helps.**" in text and "| P(C > N) | 1.00 |" in text
-    partial = scores[~((scores.label == L["S"]) & (scores.seed == 8) & (scores.task == "Walker2d"))]
-    text = "\n".join(ablation_lines(partial, partial))
-    assert "Not yet read" in text and "S (9 of 10)" in text and "Reading" not in text
-
-
-def test_fresh_verdict_leaves_out_the_screenings_seeds():
-    from qbins.analysis.recipe import ABLATION_LABELS as L
-    from qbins.analysis.recipe import fresh_verdict_lines
-
-    tasks = ("HalfCheetah", "Hopper", "Walker2d")
-    import pandas as pd
-
-    scores = pd.concat(
-        [
-            _runs({L["C"]: 0.0, L["M"]: 1.0}, range(1, 4), tasks),  # the screening's seeds (HalfCheetah: fresh)
-            _runs({L["C"]: 1.0, L["M"]: 0.2}, range(4, 7), tasks),
-        ],
-        ignore_index=True,
-    )
-    text = "\n".join(fresh_verdict_lines(scores, scores))
-    assert "| Hopper (4-10) | 1 / 1 / " in text and "(3) |" in text  # seeds 4-6 only
-    assert "| HalfCheetah (1-10) |" in text and "(6) |" in text  # HalfCheetah was never screened
-    assert "on fresh seeds = " in text
-
-
-def test_the_untuned_tasks_rule_by_hand():
-    """Welch's p by hand (scipy) decides ahead / behind / level; fewer than 5 seeds is not yet."""
-    from scipy import stats as sps
-
-    from qbins.analysis.recipe import untuned_reading
-
-    a, b = [10.0, 11.0, 12.0, 13.0, 14.0], [1.0, 2.0, 3.0, 4.0, 5.0]
-    p = sps.ttest_ind(a, b, equal_var=False).pvalue
-    assert untuned_reading(a, b) == "ahead (p < 0.001)" and p < 0.001
-    assert untuned_reading(b, a) == "behind (p < 0.001)"
-    near = [4.0, 5.0, 6.0, 7.0, 8.0]
-    p = sps.ttest_ind(near, b, equal_var=False).pvalue
-    assert untuned_reading(near, b) == f"ahead (p = {p:.3f})" and 0.001 < p < 0.05
-    close = [1.5, 2.5, 2.0, 4.5, 4.0]
-    p = sps.ttest_ind(b, close, equal_var=False).pvalue
-    assert untuned_reading(b, close) == f"level (p = {p:.3f})" and p >= 0.05
-    assert untuned_reading(a[:4], b) == "not yet (4 and 5 of 5 seeds)"
-    assert untuned_reading([1.0] * 5, [1.0] * 5).startswith("not called")
-
-
-def test_untuned_lines_read_seeds_1_to_5_of_ant_and_humanoid_only():
-    import pandas as pd
-
-    from qbins.analysis.recipe import ABLATION_LABELS as L
-    from qbins.analysis.recipe import untuned_lines
-
-    rows = [dict(task="Ant", label=L["C"], seed=s, value=2000.0 + s) for s in range(1, 6)]
-    rows += [dict(task="Ant", label=L["M"], seed=s, value=400.0 + 10 * s) for s in range(1, 6)]
-    rows += [dict(task="Ant", label=L["M"], seed=6, value=1e6)]  # seed 6: outside the rule
-    rows += [dict(task="Ant", label="sac", seed=s, value=500.0 + s) for s in range(1, 4)]
-    rows += [dict(task="Hopper", label=L["C"], seed=s, value=1.0) for s in range(1, 6)]  # tuned: not here
-    text = "\n".join(untuned_lines(pd.DataFrame(rows), {"Ant": [("SAC", 747.0)]}))
-    row = next(line for line in text.splitlines() if line.startswith("| Ant |"))
-    assert "2,003" in row and "430" in row and "(5)" in row and "1,000,000" not in row
-    assert "| ahead (p < 0.001) | not yet (5 and 3 of 5 seeds) | SAC 747 |" in row
-    assert "Hopper" not in text and "Humanoid" not in text
-    assert untuned_lines(pd.DataFrame(rows[-5:])) == []  # no run of C on an untuned task
-
-
-def test_untuned_published_points_are_simbav2_sac_and_the_best_utd1_at_100k():
-    import pandas as pd
-
-    from qbins.analysis.published import untuned_published
-
-    rows = [
-        ("SimbaV2", "SAC", "Ant", s, step, v) for s in (1, 2) for step, v in ((100_000, 700.0 + s), (1_000_000, 5e3))
-    ]
-    rows += [("TD3", "SAC", "Ant", 1, 100_000, 1.0)]  # another source's SAC: not this point
-    rows += [("DR.Q", "DR.Q", "Ant", s, 99_000, 3800.0 + s) for s in (1, 2)]
-    rows += [("SimbaV2", "CrossQ", "Ant", s, 100_000, 2000.0) for s in (1, 2)]
-    published = pd.DataFrame(rows, columns=["source", "algorithm", "task", "seed", "step", "value"])
-    assert untuned_published(published) == {"Ant": [("SAC", 701.5), ("best UTD-1 (DR.Q)", 3801.5)]}
+    assert holding(gap="level", loss="above", start="above") == set()  # no gap: nothing explains it
+    assert holding() == set()  # inconclusive
+    assert holding(loss="above") == {"loss-helps"}
+    assert holding(network="above") == {"network-not-loss"}
+    assert holding(network="above", loss="below") == set()  # N ahead of C: not this reading
+    assert holding(loss="above", network="above") == {"loss-helps", "loss-and-network"}
+    assert holding(start="above") == {"start-helps"}
+    assert holding(start="above", start_gap="level") == {"start-helps", "start-explains"}
+    assert holding(loss="above", start="above") == {"loss-helps", "start-helps"}
 
 
 def test_mse_loss_sums_the_members_batch_means():

@@ -293,8 +293,9 @@ def test_an_aggregate_never_rests_on_too_few_seeds_or_a_subset_of_the_tasks(tmp_
     assert "| ce_plus |" in aggregates and "| sac |" not in aggregates
 
 
-def test_a_study_of_an_untuned_task_alone_prints_its_reading(tmp_path):
-    """Two Ant seeds make no aggregate (3 are needed); the untuned tasks' reading still shows."""
+def test_a_study_of_an_untuned_task_alone_has_no_aggregate_and_its_published_points(tmp_path):
+    """Two Ant seeds make no aggregate (3 are needed); the published 100k points stand beside them (the
+    reading itself is the study's plan's: ``qbins verdict``)."""
     from qbins.analysis.published import mujoco_report
 
     C, M = "sac_ce_scaled_obs_gamma", "sac_ln_scaled_obs_gamma"
@@ -303,11 +304,8 @@ def test_a_study_of_an_untuned_task_alone_prints_its_reading(tmp_path):
     assert len(keep) == 4
     text = mujoco_report(study)
     assert "Not yet: no agent has 3 or more runs on every task of the study." in text
-    untuned = text.split("### The tasks nobody tuned on (seeds 1-5)")[1].split("### Cost")[0]
-    assert (
-        "| Ant | 1,895 - (2) | 383 - (2) | - | not yet (2 and 2 of 5 seeds) | not yet (2 and 0 of 5 seeds) |" in untuned
-    )
-    assert "SAC 747, best UTD-1 (DR.Q) 3,817" in untuned  # the published 100k points beside them
+    assert "| Ant | qbins sac_ce_scaled_obs_gamma | 100,000 | 1,895 |" in text
+    assert "| Ant | DR.Q (DR.Q) |" in text and "## Verdict" not in text  # no plan in this directory
 
 
 def test_the_untuned_tasks_stay_out_of_the_aggregate_unless_the_study_has_nothing_else(tmp_path):
@@ -324,7 +322,7 @@ def test_the_untuned_tasks_stay_out_of_the_aggregate_unless_the_study_has_nothin
     assert sorted(set(keep.env)) == ["Ant-v4", "HalfCheetah-v4", "Hopper-v4", "Walker2d-v4"]
     aggregates = mujoco_report(study).split("### Aggregates")[1].split("### Selection")[0]
     assert "Tasks: HalfCheetah, Hopper, Walker2d; 3 seeds per task." in aggregates
-    assert "Not aggregated: Ant, read by the untuned tasks' own rule below." in aggregates
+    assert "Not aggregated: Ant, read by the study's plan (its held-out comparisons)." in aggregates
     (tmp_path / "b").mkdir()
     only = {C: "Ant-v4", M: "Ant-v4"}
     study, _ = _study_from_committed(tmp_path / "b", {C: [1, 2, 3], M: [1, 2, 3]}, only, source="mujoco-recipe")

@@ -47,7 +47,7 @@ def test_a_two_node_cluster_without_a_shared_disk_loses_nothing(tmp_path):
     from qbins.study.executors import RAY_SHARED_ENV, RAY_TOKEN_FILE
     from tests.helpers import assert_same_run
 
-    specs = expand(envs=["Pendulum-v1"], agents=["ce", "sac"], seeds=(1, 2), sets={**TINY_RUN, "steps": 1500})
+    specs = expand(envs=["Pendulum-v1"], agents=["ce", "sac"], seeds=(1, 2), sets={**TINY_RUN, "steps": 800})
     local = run_study(specs, tmp_path / "local", workers=2, progress=False)
     assert local.failed == []
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})

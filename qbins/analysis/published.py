@@ -30,14 +30,11 @@ from qbins.analysis.recipe import (  # noqa: F401 (the recipe screening's rule: 
     SCREENING_TASKS,
     SELECTION_TIE,
     UNTUNED_TASKS,
-    ablation_lines,
-    fresh_verdict_lines,
     matched_control,
     reachable_iqm,
     recipe_candidates,
     select_variant,
     selection,
-    untuned_lines,
     verdict_lines,
 )
 from qbins.analysis.render import ci_text, figure_link  # noqa: F401 (figure_link: also read from here)
@@ -165,10 +162,9 @@ def _aggregate_lines(
     per = pool.groupby(["label", "task"]).seed.nunique()
     enough = per[per >= AGGREGATE_MIN_SEEDS].index
     mats, tasks, _ = score_matrices(pool[pd.MultiIndex.from_frame(pool[["label", "task"]]).isin(enough)])
-    untuned = untuned_lines(ours, None if published is None else untuned_published(published))
     if not mats:
         return [f"Not yet: no agent has {AGGREGATE_MIN_SEEDS} or more runs on every task of the study."] + (
-            selection(scores)[0] + untuned
+            selection(scores)[0]
         )
     agg = aggregates(mats)
     left_out = _left_out_text(pool, per, mats, tasks, apart)
@@ -183,13 +179,8 @@ def _aggregate_lines(
     ]
     chosen_lines, chosen = selection(scores)
     lines += chosen_lines
-    if chosen is not None:
+    if chosen is not None:  # the fresh-seed verdict, the ablations and the held-out tasks: the study's plan
         lines += verdict_lines(ours, mats, chosen)
-        if chosen == ABLATION_LABELS["C"]:
-            lines += fresh_verdict_lines(ours, scores, chosen)
-            if (set(ABLATION_LABELS.values()) - {chosen, ABLATION_LABELS["M"]}) & set(ours.label):
-                lines += ablation_lines(ours, scores)
-    lines += untuned
     ing, chosen_x = ingredient_reading(scores, costs)
     lines += ing
     if published is not None:
@@ -221,7 +212,7 @@ def _left_out_text(pool: pd.DataFrame, per: pd.Series, mats: dict, tasks: list[s
     if missing:
         text += f" Left out until an agent has {AGGREGATE_MIN_SEEDS} seeds there: {', '.join(missing)}."
     if apart:
-        text += f" Not aggregated: {', '.join(apart)}, read by the untuned tasks' own rule below."
+        text += f" Not aggregated: {', '.join(apart)}, read by the study's plan (its held-out comparisons)."
     return text
 
 

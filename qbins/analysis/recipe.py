@@ -177,17 +177,13 @@ def verdict_lines(ours: pd.DataFrame, mats: dict[str, np.ndarray], chosen: str, 
     return lines
 
 
-# Why the chosen variant helps (docs/mujoco.md, "Why it helps"): the rule written before the runs.
-ABLATION_TASKS = ("Hopper", "Walker2d")
-ABLATION_SEEDS = (4, 5, 6, 7, 8)  # no run that chose the recipe
+# The recipe study's roles (its plan, docs/studies/mujoco-recipe/plan.toml, reads them by name).
 ABLATION_LABELS = {  # role -> label
     "C": "sac_ce_scaled_obs_gamma",
     "M": "sac_ln_scaled_obs_gamma",
     "N": "sac_ce_scaled_obs_gamma_mse",
     "S": "sac_ln_scaled_obs_gamma_neutral",
 }
-# the verdict on seeds that took no part in the screening (HalfCheetah was not screened)
-FRESH_SEEDS = {"HalfCheetah": tuple(range(1, 11)), "Hopper": tuple(range(4, 11)), "Walker2d": tuple(range(4, 11))}
 
 
 def standing(lo: float, hi: float) -> str:
@@ -195,140 +191,6 @@ def standing(lo: float, hi: float) -> str:
     return "above" if lo > 0.5 else "below" if hi < 0.5 else "level"
 
 
-def read_ablation(p: dict[str, tuple[float, float, float]]) -> str:
-    """The reading rule on P(X > Y) with CIs, keyed "C>M", "C>N", "N>M", "S>M", "C>S" (C the chosen
-    agent, M its matched control, N the same network with MSE, S the control with a neutral start)."""
-    at = {k: standing(lo, hi) for k, (_, lo, hi) in p.items()}
-    if at["C>M"] != "above":
-        return "no gap on fresh seeds: P(C > M) is not above 0.5, so no reading below is an explanation"
-    found = []
-    if at["C>N"] == "above" and at["N>M"] == "above":
-        found.append("the loss and the network with its start each explain part of the gap")
-    elif at["C>N"] == "above":
-        found.append("the loss helps")
-    elif at["N>M"] == "above" and at["C>N"] == "level":
-        found.append("the network and its start help, not the loss")
-    if at["S>M"] == "above":
-        found.append("the start explains the gap" if at["C>S"] == "level" else "the start helps")
-    return "; ".join(found) if found else "inconclusive"
-
-
-def ablation_lines(ours: pd.DataFrame, scores: pd.DataFrame) -> list[str]:
-    """Markdown: the mechanism ablations read by their rule, on ``ABLATION_SEEDS`` of
-    ``ABLATION_TASKS`` only (``ours``: final returns; ``scores``: the same normalised); "not yet"
-    until every role has all its runs."""
-    roles = dict(ABLATION_LABELS)
-    keep = lambda d: d[d.task.isin(ABLATION_TASKS) & d.seed.isin(ABLATION_SEEDS)]  # noqa: E731
-    ours, scores = keep(ours), keep(scores)
-    lines = ["", "### Why it helps: the mechanism ablations (seeds 4-8, Hopper and Walker2d)", ""]
-    have = {r: len(scores[scores.label == lab]) for r, lab in roles.items()}
-    need = len(ABLATION_TASKS) * len(ABLATION_SEEDS)
-    lines += [
-        "| role | label | runs | " + " | ".join(ABLATION_TASKS) + " |",
-        "|---|---|---|" + "---|" * len(ABLATION_TASKS),
-    ]
-    for r, lab in roles.items():
-        runs = [task_returns(ours, t, lab) for t in ABLATION_TASKS]
-        cells = [returns_cell(v) if v.size else "-" for v in runs]
-        lines.append(f"| {r} | `{lab}` | {have[r]} of {need} | " + " | ".join(cells) + " |")
-    missing = [f"{r} ({have[r]} of {need})" for r in roles if have[r] < need]
-    if missing:
-        return [*lines, "", f"Not yet read (the rule needs every run): {', '.join(missing)}."]
-    mats, _, _ = score_matrices(scores[scores.label.isin(roles.values())])
-    pairs = ("C>M", "C>N", "N>M", "S>M", "C>S")
-    p = {k: probability_of_improvement(mats[roles[k[0]]], mats[roles[k[2]]]) for k in pairs}
-    agg = aggregates({lab: mats[lab] for lab in roles.values()})
-    lines += ["", "| P(X > Y) | value | 95% CI | against 0.5 |", "|---|---|---|---|"]
-    lines += [
-        f"| P({k[0]} > {k[2]}) | {v:.2f} | {lo:.2f}-{hi:.2f} | {standing(lo, hi)} |" for k, (v, lo, hi) in p.items()
-    ]
-    lines += ["", *aggregate_table_lines(agg), ""]
-    for t in ABLATION_TASKS:
-        v = {r: task_returns(ours, t, lab) for r, lab in roles.items()}
-        tests = "; ".join(f"{a} vs {b} {welch_cell(v[a], v[b])}" for a, b in ("CN", "NM", "SM", "CM"))
-        lines.append(f"{t}, Welch: {tests}.")
-    return [*lines, "", f"**Reading (the rule): {read_ablation(p)}.**"]
-
-
-def aggregate_table_lines(agg: pd.DataFrame) -> list[str]:
-    """IQM and optimality gap with their CIs, one row per label."""
-    out = ["| label | IQM | 95% CI | optimality gap | 95% CI |", "|---|---|---|---|---|"]
-    for r in agg.itertuples():
-        out.append(
-            f"| `{r.algorithm}` | {r.iqm:.3f} | [{r.iqm_lo:.3f}, {r.iqm_hi:.3f}] | {r.optimality_gap:.3f} | "
-            f"[{r.gap_lo:.3f}, {r.gap_hi:.3f}] |"
-        )
-    return out
-
-
-def fresh_verdict_lines(ours: pd.DataFrame, scores: pd.DataFrame, chosen: str = ABLATION_LABELS["C"]) -> list[str]:
-    """Markdown: the chosen variant against its matched control on seeds that took no part in the
-    screening (``FRESH_SEEDS``), per task (Welch) and aggregated (P(chosen > control))."""
-    control = ABLATION_LABELS["M"]
-    fresh = lambda d: d[[s in FRESH_SEEDS.get(t, ()) for t, s in zip(d.task, d.seed)]]  # noqa: E731
-    ours, scores = fresh(ours), fresh(scores)
-    lines = ["", f"### The verdict on fresh seeds: {chosen} against {control}", ""]
-    rows = []
-    for task in FRESH_SEEDS:
-        a, b = (task_returns(ours, task, lab) for lab in (chosen, control))
-        if a.size and b.size:
-            seeds = f"{min(FRESH_SEEDS[task])}-{max(FRESH_SEEDS[task])}"
-            rows.append(f"| {task} ({seeds}) | {returns_cell(a)} | {returns_cell(b)} | {welch_cell(a, b)} |")
-    if not rows:
-        return [*lines, "Not yet: no fresh seed of both."]
-    lines += [f"| task (fresh seeds) | {chosen} | {control} | Welch |", "|---|---|---|---|", *rows, ""]
-    per = scores[scores.label.isin((chosen, control))].groupby(["label", "task"]).seed.nunique()
-    if len(per) == 2 * len(FRESH_SEEDS) and per.min() >= AGGREGATE_MIN_SEEDS:
-        mats, _, _ = score_matrices(scores[scores.label.isin((chosen, control))])
-        v, lo, hi = probability_of_improvement(mats[chosen], mats[control])
-        lines.append(f"P({chosen} > {control}) on fresh seeds = {v:.2f} (95% CI {lo:.2f}-{hi:.2f}, rliable).")
-    else:
-        lines.append(f"P({chosen} > {control}) on fresh seeds: not yet ({AGGREGATE_MIN_SEEDS} seeds on every task).")
-    return lines
-
-
-# The tasks nobody tuned on (docs/mujoco.md, "Reading rule of the untuned tasks"): written before the runs.
+# The tasks nobody tuned on: read by the study's plan (its "held-out" comparisons), never aggregated
+# with the tasks the recipe was chosen on.
 UNTUNED_TASKS = ("Ant", "Humanoid")
-UNTUNED_SEEDS = (1, 2, 3, 4, 5)
-UNTUNED_OTHERS = (ABLATION_LABELS["M"], "sac")  # the matched control, then qbins's sac (its own study)
-
-
-def untuned_reading(a, b, alpha: float = 0.05) -> str:
-    """The untuned tasks' rule for one pair: "ahead" / "behind" at Welch p < ``alpha`` by the sign
-    of the mean difference, "level" otherwise, with the p (to 3 decimals, "p < 0.001" below it);
-    "not yet" until both have every seed of ``UNTUNED_SEEDS``."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if min(a.size, b.size) < len(UNTUNED_SEEDS):
-        return f"not yet ({a.size} and {b.size} of {len(UNTUNED_SEEDS)} seeds)"
-    t = stats.welch_test(a, b)
-    if t["reason"]:
-        return f"not called ({t['reason']})"
-    word = "level" if t["p"] >= alpha else ("ahead" if a.mean() > b.mean() else "behind")
-    return f"{word} (" + ("p < 0.001" if t["p"] < 0.001 else f"p = {t['p']:.3f}") + ")"
-
-
-def untuned_lines(ours: pd.DataFrame, published: dict[str, list[tuple[str, float]]] | None = None) -> list[str]:
-    """Markdown: the untuned tasks read by their rule on ``UNTUNED_SEEDS`` (``ours``: final returns
-    with columns task, label, seed, value): per task the recipe C, its matched control M and ``sac``
-    (mean [95% CI] (seeds)), C against each by ``untuned_reading``, and ``published`` (per task,
-    (name, mean at 100k) pairs) beside them, never deciding. Empty when C has no run there."""
-    chosen = ABLATION_LABELS["C"]
-    ours = ours[ours.task.isin(UNTUNED_TASKS) & ours.seed.isin(UNTUNED_SEEDS)]
-    tasks = [t for t in UNTUNED_TASKS if not ours[(ours.task == t) & (ours.label == chosen)].empty]
-    if not tasks:
-        return []
-    labels = (chosen, *UNTUNED_OTHERS)
-    lines = ["", "### The tasks nobody tuned on (seeds 1-5)", ""]
-    lines += [
-        "| task | " + " | ".join(f"`{lab}`" for lab in labels) + " | "
-        + " | ".join(f"C vs `{lab}`" for lab in UNTUNED_OTHERS) + " | published at 100k |",
-        "|---|" + "---|" * (len(labels) + len(UNTUNED_OTHERS) + 1),
-    ]  # fmt: skip
-    for task in tasks:
-        v = {lab: task_returns(ours, task, lab) for lab in labels}
-        pub = ", ".join(f"{name} {m:,.0f}" for name, m in (published or {}).get(task, [])) or "-"
-        lines.append(
-            f"| {task} | " + " | ".join(mean_ci_cell(v[lab]) for lab in labels) + " | "
-            + " | ".join(untuned_reading(v[chosen], v[lab]) for lab in UNTUNED_OTHERS) + f" | {pub} |"
-        )  # fmt: skip
-    return lines

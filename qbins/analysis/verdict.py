@@ -277,6 +277,13 @@ def outcome_of(result: dict[str, Any], part: str) -> str | None:
     return next((r["outcome"] for r in result["tasks"] if r["task"] == part), None)
 
 
+def conclusion_holds(c, outcome) -> bool | None:
+    """Whether conclusion ``c`` holds, given ``outcome(comparison id, "pooled" or a task)`` (None
+    while that outcome is not yet read): None while any outcome it needs is missing."""
+    got = [outcome(cid, part) for cid, part, _ in c.when]
+    return None if any(g is None for g in got) else all(g == w for g, (_, _, w) in zip(got, c.when))
+
+
 def verdict(path: str | Path) -> dict[str, Any]:
     """The plan's every comparison and conclusion on the runs now in its studies (JSON-able)."""
     plan = load_plan(path)
@@ -284,11 +291,10 @@ def verdict(path: str | Path) -> dict[str, Any]:
     norm = normaliser(plan)
     results = [read_comparison(plan, c, returns, norm) for c in plan.comparisons]
     by_id = {r["id"]: r for r in results}
-    conclusions = []
-    for c in plan.conclusions:
-        got = [outcome_of(by_id[cid], part) for cid, part, _ in c.when]
-        holds = None if any(g is None for g in got) else all(g == w for g, (_, _, w) in zip(got, c.when))
-        conclusions.append({"id": c.id, "text": c.text, "holds": holds})
+    conclusions = [
+        {"id": c.id, "text": c.text, "holds": conclusion_holds(c, lambda cid, part: outcome_of(by_id[cid], part))}
+        for c in plan.conclusions
+    ]
     tables = [read_table(plan, t, returns) for t in plan.tables]
     outside = returns[[s not in plan.declared(t) for t, s in zip(returns.task, returns.seed)]]
     return {
