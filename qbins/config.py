@@ -151,6 +151,11 @@ class Config:
     renorm_warmup: int = _f(
         100_000, "crossq: critic updates during which BatchRenorm is plain BatchNorm (r = 1, d = 0; CrossQ: 100,000)"
     )
+    critic_blocks: int = _f(
+        0,
+        "residual critic (Simba): an embedding to width hidden[0], then N blocks x + W2 relu(W1 LN(x)) (W1 to 4x the "
+        "width), a final LayerNorm and the head (0: the plain MLP of hidden)",
+    )
     support: Support = _f(
         "fixed",
         "categorical support: fixed ([v_min, v_max]), auto (set from the warm-up's returns) or scaled "
@@ -241,11 +246,17 @@ def _check_ranges(cfg: Config) -> None:
         "q_episodes",
         "threads",
         "renorm_warmup",
+        "critic_blocks",
     ]:
         if getattr(cfg, name) < 0:
             raise QbinsError(f"{name}={getattr(cfg, name)} is invalid: must be >= 0")
     if cfg.checkpoint_every < 0:
         raise QbinsError(f"checkpoint_every={cfg.checkpoint_every} is invalid: must be >= 0 (0: no checkpoints)")
+    if cfg.critic_blocks and cfg.crossq:
+        raise QbinsError(
+            f"critic_blocks={cfg.critic_blocks} with crossq=true is invalid: the residual critic has LayerNorm, "
+            "CrossQ's BatchRenorm; choose one"
+        )
     if not cfg.checkpoint_minutes >= 0:
         raise QbinsError(f"checkpoint_minutes={cfg.checkpoint_minutes} is invalid: must be >= 0 (0: by steps only)")
     if not cfg.reward_g_max > 0:  # before the support check: support=scaled derives v_min/v_max from it

@@ -87,7 +87,11 @@ class EnsembleMLP(nn.Module):
     ``layer_norm``: Linear -> LayerNorm -> ReLU in every hidden layer (as SimbaV2, BRC, FastTD3).
     ``batch_renorm`` (CrossQ): BatchRenorm before every Linear, on the input and on each hidden
     ReLU's output (instead of LayerNorm); ``forward(x, stats)`` with a list runs it in training mode
-    and collects each layer's batch statistics, which ``track`` then adds to the running ones."""
+    and collects each layer's batch statistics, which ``track`` then adds to the running ones.
+
+    ``blocks`` = N > 0 (Simba, Lee et al. 2024): an embedding Linear(I, h), then N residual blocks
+    x <- x + W_2 relu(W_1 LN(x) + b_1) + b_2 (W_1: h -> 4h, W_2: 4h -> h), a final LayerNorm and the
+    head Linear(h, O), with h = ``hidden[0]`` (the other widths and ``layer_norm`` unused)."""
 
     def __init__(
         self,
@@ -98,9 +102,17 @@ class EnsembleMLP(nn.Module):
         layer_norm=False,
         batch_renorm: bool = False,
         renorm_warmup: int = 100_000,
+        blocks: int = 0,
     ):
         super().__init__()
-        self.members = members
+        self.members, self.blocks = members, blocks
+        if blocks:
+            h = hidden[0]
+            widths = [in_features, h, *([4 * h, h] * blocks), out_features]  # embed, (W_1, W_2) per block, head
+            self.layers = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(widths[:-1], widths[1:]))
+            self.norms = nn.ModuleList(EnsembleLayerNorm(members, h) for _ in range(blocks + 1))  # + the final one
+            self.renorms = None
+            return
         sizes = [in_features, *hidden, out_features]
         self.layers = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
         norms = layer_norm and not batch_renorm
@@ -112,6 +124,12 @@ class EnsembleMLP(nn.Module):
     def forward(self, x: Tensor, stats: list | None = None) -> Tensor:
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.members, -1, -1)  # (E, B, I)
+        if self.blocks:
+            x = self.layers[0](x)  # (E, B, h)
+            for b in range(self.blocks):
+                up, down = self.layers[1 + 2 * b], self.layers[2 + 2 * b]
+                x = x + down(torch.relu(up(self.norms[b](x))))  # (E, B, 4h) inside, (E, B, h) out
+            return self.layers[-1](self.norms[-1](x))
         for i, layer in enumerate(self.layers):
             if self.renorms is not None:
                 x = self.renorms[i](x, stats)

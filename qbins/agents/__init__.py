@@ -48,9 +48,11 @@ def _categorical(cfg: Config, obs_dim: int, act_dim: int) -> CategoricalCritic:
 
 
 def _renorm(cfg: Config) -> dict:
-    """CrossQ's BatchRenorm critic, behind a SAC actor (the only one that drops its target network)."""
+    """The critic network's options: CrossQ's BatchRenorm critic, behind a SAC actor (the only one
+    that drops its target network); Simba's residual blocks (``critic_blocks``)."""
     crossq = cfg.crossq and get_agent_spec(cfg.agent).actor == "sac"
-    return {"batch_renorm": True, "renorm_warmup": cfg.renorm_warmup} if crossq else {}
+    net = {"batch_renorm": True, "renorm_warmup": cfg.renorm_warmup} if crossq else {}
+    return {**net, "blocks": cfg.critic_blocks} if cfg.critic_blocks else net
 
 
 def _scalar(cfg: Config, obs_dim: int, act_dim: int) -> ScalarCritic:
